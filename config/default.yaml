@@ -1,0 +1,64 @@
+# slamcal config: every key with its default. Paths are relative to this file.
+# Sections robot, extrinsic_guess, floor and topics are CONTRACT.md's; the rest
+# are slamcal's own. A key not listed here is an error (exit status 2).
+
+robot:
+  urdf: null                   # the robot's URDF; null: two plain trajectories (/mount/pose), calibrate only
+  mount_frame: mount           # the URDF link the device is strapped to (a head link, a mast)
+  footprint_frame: footprint   # the URDF frame on the floor under the robot, z up
+  standing_pose: {}            # {joint: value} for joints that /joint_states does not report [rad, m]
+
+extrinsic_guess: null          # optional starting guess of X = mount_T_device, for example:
+#  translation: [0.1, 0.0, 0.1]     # m, the device origin in mount axes
+#  rotation_xyzw: [0, 0, 0, 1]
+
+floor: null                    # optional floor plane n . p + d = 0 in map (else the /floor topic), e.g.:
+#  normal: [0, 1, 0]                # unit, pointing up (a HoloLens map is y-up)
+#  offset: 1.2                      # d [m]
+
+topics:
+  device_pose: /device/pose    # geometry_msgs/msg/PoseStamped, T_map_device
+  joint_states: /joint_states  # sensor_msgs/msg/JointState
+  odom: /odom                  # nav_msgs/msg/Odometry, T_odom_footprint (absent: the base did not move)
+  floor: /floor                # shape_msgs/msg/Plane, the floor in map
+  mount_pose: /mount/pose      # geometry_msgs/msg/PoseStamped, T_odom_mount (no-URDF sessions)
+
+noise:                         # 1-sigma input noise
+  device_translation: 0.001    # m, per SLAM pose
+  device_rotation: 0.0005      # rad, per SLAM pose
+  joint_position: 0.0005       # rad (m for prismatic joints), per encoder reading
+  odom_translation: 0.002      # m, per relative odometry motion
+  odom_rotation: 0.002         # rad, per relative odometry motion
+  floor_distance: 0.005        # m, footprint origin to the floor plane
+  floor_angle: 0.005           # rad, footprint z axis to the floor normal
+  robust_k: 3.0                # Huber threshold, in sigmas: one bad pair cannot drag the answer
+
+drift:                         # random walk of the attachment offset (strap slip)
+  rotation_rate: 0.002         # rad / sqrt(s)
+  translation_rate: 0.0002     # m / sqrt(s)
+
+calibration:                   # offline calibration (slamcal calibrate)
+  min_rotation: 0.1            # rad: a rotation motion pair turns at least this much
+  min_translation: 0.15        # m: a translation motion pair moves at least this far
+  max_pairs: 400               # motion pairs kept (spread evenly over the session)
+  max_iterations: 50           # Levenberg-Marquardt iterations
+
+validation:                    # checks at the input boundary (sessions and Zenoh)
+  quaternion_tolerance: 0.01   # | |q| - 1 | up to this: normalised; beyond: rejected
+  max_gap: 0.5                 # s: a longer silence on a stream is reported as a gap
+  jump_speed: 3.0              # m/s: faster device motion is a SLAM relocalization jump
+  jump_angular_speed: 10.0     # rad/s: likewise for rotation
+
+daemon:                        # slamcal run
+  prefix: slamcal              # Zenoh key prefix (e.g. robots/pepper1)
+  keyframe_interval: 0.5       # s between keyframes in the graph
+  lag: 30.0                    # s of keyframes kept by the fixed-lag smoother
+  state_file: ""               # empty: <prefix, / as _>.state.yaml in the working folder
+  state_period: 10.0           # s between state saves (also saved on SIGTERM / SIGINT)
+  status_period: 1.0           # s between <prefix>/status messages
+
+zenoh:
+  mode: peer                   # peer (no router needed on one machine) or client
+  connect: []                  # endpoints to connect to, e.g. tcp/127.0.0.1:7447 (--connect adds)
+  listen: []                   # endpoints to listen on (--listen adds)
+  multicast_scouting: true     # find peers on the LAN by multicast

@@ -1,0 +1,69 @@
+"""The `slamcal` command: a thin layer over typed library calls.
+
+Each subcommand lives in its own module, which provides
+``add_arguments(parser)`` and ``main(args) -> int``; this file only wires
+them and maps slamcal's errors to the contract's exit statuses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from estimator.errors import SlamcalError
+
+# (command, module, one-line help)
+COMMANDS = [
+    ("demo", "estimator.demo", "the whole system on a simulated Pepper, in one command"),
+    ("simulate", "estimator.simulate", "write a synthetic session with its ground truth"),
+    ("calibrate", "estimator.calibrate", "offline motion-based calibration of X = mount_T_device"),
+    ("smooth", "estimator.smooth", "offline smoothing: the corrected footprint trajectory in map"),
+    ("evaluate", "estimator.evaluate", "footprint and calibration errors of a simulated session"),
+    ("run", "estimator.daemon", "the online estimator daemon over Zenoh"),
+    ("replay", "estimator.zenoh_tools", "publish a session over Zenoh with its timing"),
+    ("record", "estimator.zenoh_tools", "write what is on the slamcal keys to rosbag2 MCAP"),
+    ("echo", "estimator.zenoh_tools", "print decoded messages on a Zenoh key"),
+    ("import", "estimator.trajectories", "two plain trajectories (TUM or CSV) into a session"),
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="slamcal",
+        description="Calibrate a SLAM device strapped to a robot and turn its pose into the robot's footprint pose.",
+    )
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module_name, help_text in COMMANDS:
+        module = importlib.import_module(module_name)
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        adder = getattr(module, f"add_{name}_arguments", None) or module.add_arguments
+        adder(p)
+        p.set_defaults(_main=getattr(module, f"main_{name}", None) or module.main)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING if args.quiet else (logging.INFO if args.verbose == 0 else logging.DEBUG)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(args._main(args) or 0)
+    except SlamcalError as exc:
+        print(f"slamcal {args.command}: error: {exc}", file=sys.stderr)
+        return exc.exit_status
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,84 @@
+"""Batches of rigid transforms as (N, 4, 4) arrays, and their conversions.
+
+Single poses inside graphs are ``gtsam.Pose3``; whole trajectories are numpy
+batches so that 100k-pose sessions stay vectorised. Rotation algebra on the
+batches is scipy's ``Rotation`` (quaternions are always named with their
+order: ``quat_xyzw`` is ROS's and scipy's, gtsam's constructor is w-first).
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+
+def from_tq(translation: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
+    """Transforms from translations (..., 3) [m] and unit quaternions (..., 4) xyzw."""
+    translation = np.asarray(translation, dtype=float)
+    quat_xyzw = np.asarray(quat_xyzw, dtype=float)
+    single = translation.ndim == 1
+    t = translation.reshape(-1, 3)
+    q = quat_xyzw.reshape(-1, 4)
+    out = np.tile(np.eye(4), (len(t), 1, 1))
+    out[:, :3, :3] = Rotation.from_quat(q).as_matrix()
+    out[:, :3, 3] = t
+    return out[0] if single else out
+
+
+def to_tq(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Translations (..., 3) and quaternions (..., 4) xyzw (w >= 0) of transforms."""
+    T = np.asarray(T, dtype=float)
+    single = T.ndim == 2
+    Tb = T.reshape(-1, 4, 4)
+    q = Rotation.from_matrix(Tb[:, :3, :3]).as_quat(canonical=True)
+    t = Tb[:, :3, 3].copy()
+    return (t[0], q[0]) if single else (t, q)
+
+
+def inverse(T: np.ndarray) -> np.ndarray:
+    """Inverse of one (4, 4) or a batch (N, 4, 4) of rigid transforms."""
+    T = np.asarray(T, dtype=float)
+    R = T[..., :3, :3]
+    t = T[..., :3, 3]
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(R, -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def to_pose3(T: np.ndarray) -> gtsam.Pose3:
+    """A (4, 4) transform as a gtsam.Pose3."""
+    return gtsam.Pose3(np.asarray(T, dtype=float))
+
+
+def rotvec(T: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) [rad] of transforms."""
+    T = np.asarray(T, dtype=float)
+    return Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3)).as_rotvec().reshape(T.shape[:-2] + (3,))
+
+
+def interpolate(stamps: np.ndarray, T: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Interpolate transforms on SE(3) (slerp rotation, linear translation) at times ``at``.
+
+    ``stamps`` must be strictly increasing and ``at`` inside their span.
+    """
+    stamps = np.asarray(stamps, dtype=float)
+    at = np.asarray(at, dtype=float)
+    if len(stamps) == 1:
+        return np.repeat(T[:1], len(at), axis=0)
+    rot = Slerp(stamps, Rotation.from_matrix(T[:, :3, :3]))(at)
+    out = np.tile(np.eye(4), (len(at), 1, 1))
+    out[:, :3, :3] = rot.as_matrix()
+    for k in range(3):
+        out[:, k, 3] = np.interp(at, stamps, T[:, k, 3])
+    return out
+
+
+def angle_between(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
+    """Rotation angle [rad] of T_a^-1 T_b, batched."""
+    R = np.einsum("...ji,...jk->...ik", T_a[..., :3, :3], T_b[..., :3, :3])
+    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    return np.arccos(cos)
