@@ -1,0 +1,616 @@
+"""Offline motion-based calibration of X = mount_T_device (`slamcal calibrate`).
+
+Pipeline (paper Sec. III, then beyond it):
+
+1. motion pairs: keyframes, pairs whose relative motion carries information
+   (enough rotation or translation), classified as horizontal rotation,
+   vertical rotation, forward translation or mixed;
+2. closed-form start from the pairs alone (Eqs. 8-13), the floor fixing what
+   planar motion cannot (Eqs. 14-15); no guess needed;
+3. refinement in GTSAM: hand-eye motion factors (AX = XB) and floor-contact
+   factors, robust (Huber);
+4. observability: from the information each kind of factor carries, each of
+   tx..rz is marked motion, floor, prior or unobservable;
+5. uncertainty: a first-order covariance that accounts for pairs sharing
+   samples (a sandwich over the per-sample noise), scaled by how the
+   residuals compare with the noise the config expects.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+import factors
+from estimator import poses
+from estimator.calibration_io import (
+    PARAMETERS,
+    Calibration,
+    covariance_in_mount_axes,
+    write_calibration,
+)
+from estimator.config import Config
+from estimator.errors import CalibrationError, UndeterminedError
+from estimator.samples import Samples
+from factors.world import world_error, world_factor
+
+log = logging.getLogger(__name__)
+
+X_KEY = gtsam.symbol("x", 0)
+KEYFRAME_SPACING = 0.1  # s between keyframes considered for pairs
+ANCHOR_SPACING = 2.0  # s between anchor keyframes
+MAX_PAIR_SPAN = 15.0  # s: longer pairs accumulate odometry drift
+DETERMINED_TRANSLATION = 0.02  # m: a parameter with a smaller std is determined
+DETERMINED_ROTATION = 0.02  # rad
+UNDETERMINED_VARIANCE = 1.0e6  # written for a parameter nothing determines
+PRIOR_SIGMAS = np.array([0.2, 0.2, 0.2, 0.05, 0.05, 0.05])  # [rot rad; trans m] of extrinsic_guess
+REGULARISER_SIGMA = 1.0e3  # keeps the solve defined along directions nothing determines
+
+# What would determine a parameter, by parameter: the hint in the exit-3 message.
+HINTS = {
+    "tx": "add a head rotation about a vertical or sideways axis",
+    "ty": "add a horizontal head (or base) rotation",
+    "tz": "add a vertical head rotation, or give the floor",
+    "rx": "add a rotation about any axis other than x",
+    "ry": "add a horizontal rotation or a forward drive",
+    "rz": "add a vertical head rotation, or drive forward",
+}
+
+
+@dataclass
+class MotionPairs:
+    """Relative motions between sample pairs (i, j), i < j, in one segment.
+
+    Attributes:
+        i, j: (P,) sample indices.
+        A: (P, 4, 4) robot motions mount_i_T_mount_j.
+        B: (P, 4, 4) device motions device_i_T_device_j.
+        kind: (P,) str: horizontal_rotation, vertical_rotation, forward_translation, mixed.
+        angle: (P,) robot rotation angle [rad]; distance: (P,) robot translation [m].
+    """
+
+    i: np.ndarray
+    j: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    kind: np.ndarray
+    angle: np.ndarray
+    distance: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.i)
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        """Counts and coverage per kind (angles [rad], distances [m])."""
+        out: dict[str, dict[str, float]] = {}
+        for kind in ("horizontal_rotation", "vertical_rotation", "forward_translation", "mixed"):
+            m = self.kind == kind
+            out[kind] = {
+                "count": int(m.sum()),
+                "max_angle": float(self.angle[m].max()) if m.any() else 0.0,
+                "max_distance": float(self.distance[m].max()) if m.any() else 0.0,
+            }
+        return out
+
+
+@dataclass
+class CalibrationResult:
+    """The calibration with what went into it."""
+
+    calibration: Calibration
+    pairs: MotionPairs
+    closed_form: gtsam.Pose3
+    residuals: dict[str, float] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    @property
+    def undetermined(self) -> list[str]:
+        """Parameters marked unobservable."""
+        return self.calibration.undetermined
+
+
+def keyframes(stamps: np.ndarray, spacing: float = KEYFRAME_SPACING) -> np.ndarray:
+    """Indices of samples at least ``spacing`` seconds apart."""
+    keep = []
+    last = -np.inf
+    for k, t in enumerate(stamps):
+        if t - last >= spacing:
+            keep.append(k)
+            last = t
+    return np.asarray(keep, dtype=int)
+
+
+def select_pairs(samples: Samples, config: Config) -> MotionPairs:
+    """Motion pairs that carry information: anchors paired with the keyframes around them.
+
+    Every ANCHOR_SPACING seconds a keyframe becomes an anchor, paired with
+    each keyframe of the same segment within MAX_PAIR_SPAN of it whose robot
+    motion turns by ``min_rotation`` or moves by ``min_translation``. Pairs
+    from one anchor share its noise, so the answer comes close to using every
+    sample as an independent measurement; the covariance accounts for the
+    samples that pairs share (see ``_linear_terms``).
+    """
+    cal = config.calibration
+    kf = keyframes(samples.stamps)
+    seg = samples.segment[kf]
+    M = samples.odom_T_mount[kf]
+    D = samples.map_T_device[kf]
+    M_inv = poses.inverse(M)
+    D_inv = poses.inverse(D)
+    t = samples.stamps[kf]
+    anchors = kf_positions(t, ANCHOR_SPACING)
+    pairs_i, pairs_j = [], []
+    for a in anchors:
+        lo = np.searchsorted(t, t[a] - MAX_PAIR_SPAN, side="left")
+        hi = np.searchsorted(t, t[a] + MAX_PAIR_SPAN, side="right")
+        cand = np.arange(lo, hi)
+        cand = cand[(seg[cand] == seg[a]) & (cand != a)]
+        if len(cand) == 0:
+            continue
+        A = np.einsum("ij,njk->nik", M_inv[a], M[cand])
+        ang = poses.angle_between(np.eye(4)[None], A)
+        dist = np.linalg.norm(A[:, :3, 3], axis=1)
+        informative = cand[(ang >= cal.min_rotation) | (dist >= cal.min_translation)]
+        pairs_i.extend([a] * len(informative))
+        pairs_j.extend(informative.tolist())
+    if not pairs_i:
+        return _empty_pairs()
+    pi = np.asarray(pairs_i)
+    pj = np.asarray(pairs_j)
+    if len(pi) > cal.max_pairs:
+        keep = np.unique(np.linspace(0, len(pi) - 1, cal.max_pairs).round().astype(int))
+        pi, pj = pi[keep], pj[keep]
+    A = np.einsum("nij,njk->nik", M_inv[pi], M[pj])
+    B = np.einsum("nij,njk->nik", D_inv[pi], D[pj])
+    angle = poses.angle_between(np.eye(4)[None], A)
+    distance = np.linalg.norm(A[:, :3, 3], axis=1)
+    kind = _classify(A, M[pi], angle, distance, cal.min_rotation, cal.min_translation)
+    return MotionPairs(kf[pi], kf[pj], A, B, kind, angle, distance)
+
+
+def kf_positions(stamps: np.ndarray, spacing: float) -> np.ndarray:
+    """Positions in ``stamps`` at least ``spacing`` apart (the first included)."""
+    return keyframes(stamps, spacing)
+
+
+def _empty_pairs() -> MotionPairs:
+    z = np.zeros(0)
+    return MotionPairs(z.astype(int), z.astype(int), np.zeros((0, 4, 4)), np.zeros((0, 4, 4)),
+                       np.zeros(0, dtype="<U20"), z, z)
+
+
+def _classify(A: np.ndarray, odom_T_mount_i: np.ndarray, angle: np.ndarray, distance: np.ndarray,
+              min_rotation: float, min_translation: float) -> np.ndarray:
+    """Motion kinds, judged in the odometry frame (its z is the robot's up)."""
+    axis_mount = poses.rotvec(A)
+    norm = np.linalg.norm(axis_mount, axis=1, keepdims=True)
+    axis_mount = axis_mount / np.maximum(norm, 1e-12)
+    axis_odom = np.einsum("nij,nj->ni", odom_T_mount_i[:, :3, :3], axis_mount)
+    up = np.abs(axis_odom[:, 2])
+    kind = np.full(len(A), "mixed", dtype="<U20")
+    rot = angle >= min_rotation
+    kind[rot & (up > math.cos(math.radians(20)))] = "horizontal_rotation"
+    kind[rot & (up < math.sin(math.radians(20)))] = "vertical_rotation"
+    kind[(angle < 0.5 * min_rotation) & (distance >= min_translation)] = "forward_translation"
+    return kind
+
+
+def _device_sigmas(config: Config) -> tuple[np.ndarray, np.ndarray]:
+    """Per-sample noise sigmas [rot; trans] of the device pose and of odom_T_mount."""
+    n = config.noise
+    device = np.array([n.device_rotation] * 3 + [n.device_translation] * 3)
+    # The mount pose through the kinematics: encoder noise on a few joints,
+    # with lever arms of a few decimetres; odometry noise when the base moves.
+    robot_rot = math.hypot(n.joint_position * math.sqrt(2.0), 0.0)
+    robot = np.array([robot_rot] * 3 + [n.joint_position * 0.3] * 3)
+    return device, robot
+
+
+def closed_form_start(samples: Samples, pairs: MotionPairs, config: Config) -> tuple[gtsam.Pose3, dict]:
+    """The paper's closed form (Eqs. 8-15) from the pairs, no guess needed."""
+    cal = config.calibration
+    prior_rot = None
+    if config.extrinsic_guess is not None:
+        q = config.extrinsic_guess.rotation_xyzw
+        prior_rot = gtsam.Rot3.Quaternion(q[3], q[0], q[1], q[2])
+    X0, diag = factors.handeye_closed_form(
+        pairs.A, pairs.B, min_rotation=cal.min_rotation, min_translation=cal.min_translation,
+        max_translation_rotation=0.5 * cal.min_rotation, prior_rotation=prior_rot,
+    )
+    info = {
+        "rotation_rank": diag.rotation.rank,
+        "translation_null_directions": diag.translation_null_directions.tolist(),
+        "used_floor": False,
+    }
+    null = diag.translation_null_directions
+    if len(null) and samples.floor is not None and samples.footprint_T_mount is not None:
+        idx = np.linspace(0, len(samples) - 1, min(len(samples), 300)).round().astype(int)
+        plane = np.median(samples.floor[idx], axis=0)
+        fit = factors.height_from_floor(
+            X0.rotation(), np.asarray(X0.translation()), null, plane[:3], float(plane[3]),
+            samples.map_T_device[idx], poses.inverse(samples.footprint_T_mount[idx]),
+        )
+        X0 = gtsam.Pose3(X0.rotation(), fit.translation)
+        info["used_floor"] = True
+    return X0, info
+
+
+@dataclass
+class Stretches:
+    """Stretches where the base stands still: one Y = map_T_odom each (AX = YB factors).
+
+    Attributes:
+        label: (N,) stretch number per sample, -1 outside any stretch.
+        samples: indices of the samples that get a world factor.
+        count: number of stretches.
+    """
+
+    label: np.ndarray
+    samples: np.ndarray
+    count: int
+
+
+def static_stretches(samples: Samples, min_rotation: float, max_factors: int = 6000) -> Stretches:
+    """Stretches of one segment over which odometry stays within 2 mm / 2 mrad and the head turns.
+
+    Only URDF sessions qualify (their odometry says when the base stands
+    still); two plain trajectories may drift against each other, so they use
+    motion pairs only.
+    """
+    n = len(samples)
+    label = np.full(n, -1, dtype=int)
+    if samples.footprint_T_mount is None:
+        return Stretches(label, np.zeros(0, dtype=int), 0)
+    odom = samples.odom_T_footprint if samples.odom_T_footprint is not None else np.tile(np.eye(4), (n, 1, 1))
+    count = 0
+    start = 0
+    while start < n:
+        ref = odom[start]
+        end = start + 1
+        while end < n and samples.segment[end] == samples.segment[start]:
+            dt = np.linalg.norm(odom[end, :3, 3] - ref[:3, 3])
+            dr = poses.angle_between(ref, odom[end])
+            if dt > 0.002 or dr > 0.002:
+                break
+            end += 1
+        idx = np.arange(start, end)
+        turn = poses.angle_between(samples.odom_T_mount[start][None], samples.odom_T_mount[idx])
+        if samples.stamps[end - 1] - samples.stamps[start] >= 3.0 and turn.max() >= min_rotation:
+            label[idx] = count
+            count += 1
+        start = end
+    chosen = np.flatnonzero(label >= 0)
+    if len(chosen) > max_factors:
+        chosen = chosen[np.linspace(0, len(chosen) - 1, max_factors).round().astype(int)]
+    return Stretches(label, chosen, count)
+
+
+def _y_key(s: int) -> int:
+    return gtsam.symbol("y", s)
+
+
+@dataclass
+class _Terms:
+    """Linearised pieces of the refined problem at the solution.
+
+    Informations are over [X, Y_0 .. Y_S-1] (Pose3 tangents, 6 each); the
+    covariance is X's alone (tangent [rot; trans]).
+    """
+
+    H_motion: np.ndarray
+    H_floor: np.ndarray
+    H_prior: np.ndarray
+    covariance: np.ndarray
+    chi2: float
+    expected_chi2: float
+    rotation_rms: float
+    translation_rms: float
+    floor_height_rms: float
+
+
+def _floor_indices(samples: Samples, max_count: int = 300) -> np.ndarray:
+    if samples.floor is None or samples.footprint_T_mount is None:
+        return np.zeros(0, dtype=int)
+    kf = keyframes(samples.stamps, 0.25)
+    if len(kf) > max_count:
+        kf = kf[np.linspace(0, len(kf) - 1, max_count).round().astype(int)]
+    return kf
+
+
+def _pairs_outside_stretches(pairs: MotionPairs, stretches: Stretches) -> np.ndarray:
+    """Pairs whose two samples are not in one stretch (world factors already hold those)."""
+    li, lj = stretches.label[pairs.i], stretches.label[pairs.j]
+    return np.flatnonzero(~((li >= 0) & (li == lj)))
+
+
+def refine(samples: Samples, pairs: MotionPairs, X0: gtsam.Pose3, config: Config) -> tuple[gtsam.Pose3, _Terms]:
+    """Levenberg-Marquardt on world, hand-eye and floor factors, then the linearised terms."""
+    noise = config.noise
+    s_dev, s_rob = _device_sigmas(config)
+    floor_idx = _floor_indices(samples)
+    floor_sigmas = np.array([noise.floor_distance, noise.floor_angle, noise.floor_angle])
+    huber = gtsam.noiseModel.mEstimator.Huber.Create(noise.robust_k)
+    stretches = static_stretches(samples, config.calibration.min_rotation)
+    use_pairs = _pairs_outside_stretches(pairs, stretches)
+    world_model = gtsam.noiseModel.Robust.Create(
+        huber, gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(s_dev**2 + s_rob**2)))
+    guess = _guess_pose(config)
+
+    def build(X_lin: gtsam.Pose3) -> gtsam.NonlinearFactorGraph:
+        graph = gtsam.NonlinearFactorGraph()
+        for p in use_pairs:
+            cov = factors.motion_covariance(pairs.A[p], pairs.B[p], s_dev[:3], s_dev[3:], s_rob[:3], s_rob[3:], X_lin)
+            model = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Gaussian.Covariance(cov))
+            graph.add(factors.handeye_factor(X_KEY, pairs.A[p], pairs.B[p], model))
+        for k in stretches.samples:
+            graph.add(world_factor(_y_key(stretches.label[k]), X_KEY, samples.map_T_device[k],
+                                   samples.odom_T_mount[k], world_model))
+        floor_model = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(floor_sigmas))
+        for k in floor_idx:
+            plane = samples.floor[k]
+            graph.add(factors.floor_factor(X_KEY, samples.map_T_device[k], samples.footprint_T_mount[k],
+                                           plane[:3], float(plane[3]), floor_model))
+        graph.add(gtsam.PriorFactorPose3(X_KEY, X0, gtsam.noiseModel.Isotropic.Sigma(6, REGULARISER_SIGMA)))
+        if guess is not None:
+            graph.add(gtsam.PriorFactorPose3(X_KEY, guess, gtsam.noiseModel.Diagonal.Sigmas(PRIOR_SIGMAS)))
+        return graph
+
+    values = gtsam.Values()
+    values.insert(X_KEY, X0)
+    for s in range(stretches.count):
+        k = int(np.flatnonzero(stretches.label == s)[0])
+        Y0 = poses.to_pose3(samples.map_T_device[k] @ poses.inverse(X0.matrix()) @ poses.inverse(samples.odom_T_mount[k]))
+        values.insert(_y_key(s), Y0)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(config.calibration.max_iterations)
+    params.setRelativeErrorTol(1e-10)
+    params.setAbsoluteErrorTol(1e-12)
+    # Two rounds: the motion noise depends on X (lever arms), so rebuild once at the first answer.
+    for _ in range(2):
+        try:
+            values = gtsam.LevenbergMarquardtOptimizer(build(values.atPose3(X_KEY)), values, params).optimize()
+        except RuntimeError as exc:
+            raise CalibrationError(f"the refinement failed: {exc}") from None
+    X = values.atPose3(X_KEY)
+    Ys = [values.atPose3(_y_key(s)) for s in range(stretches.count)]
+    return X, _linear_terms(samples, pairs, use_pairs, stretches, Ys, floor_idx, X, config, floor_sigmas)
+
+
+def _guess_pose(config: Config) -> gtsam.Pose3 | None:
+    g = config.extrinsic_guess
+    if g is None:
+        return None
+    q = g.rotation_xyzw
+    return gtsam.Pose3(gtsam.Rot3.Quaternion(q[3], q[0], q[1], q[2]), np.asarray(g.translation, dtype=float))
+
+
+def _huber_weight(whitened_norm: float, k: float) -> float:
+    return 1.0 if whitened_norm <= k else k / whitened_norm
+
+
+def _schur_x(H: np.ndarray) -> np.ndarray:
+    """The information on X (first 6) with the Y's marginalised out."""
+    if len(H) == 6:
+        return H
+    Hyy = H[6:, 6:] + np.eye(len(H) - 6) / REGULARISER_SIGMA**2
+    return H[:6, :6] - H[:6, 6:] @ np.linalg.solve(Hyy, H[6:, :6])
+
+
+def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, stretches: Stretches,
+                  Ys: list[gtsam.Pose3], floor_idx: np.ndarray, X: gtsam.Pose3, config: Config,
+                  floor_sigmas: np.ndarray) -> _Terms:
+    """Information per factor kind and the sandwich covariance of X at the solution.
+
+    A pair's residual depends on the noise of its two samples,
+    e ~= -(eta_j - Ad(B^-1) eta_i) + Ad(X^-1) (nu_j - Ad(A^-1) nu_i) (eta the
+    device, nu the mount pose noise); a world factor's on its one sample,
+    e ~= -eta + Ad(X^-1) nu; a floor factor's on its sample's device noise
+    (dr/deta = -dr/dX) and on the floor's own error. Summing each sample's
+    influence over its factors before squaring gives the covariance of the
+    weighted least-squares answer with the correlations of shared samples.
+    """
+    k_huber = config.noise.robust_k
+    s_dev, s_rob = _device_sigmas(config)
+    S_dev = np.diag(s_dev**2)
+    S_rob = np.diag(s_rob**2)
+    dim = 6 + 6 * stretches.count
+    Ad_Xinv = X.inverse().AdjointMap()
+    n_samples = len(samples)
+    infl_dev = np.zeros((n_samples, dim, 6))
+    infl_rob = np.zeros((n_samples, dim, 6))
+    H_motion = np.zeros((dim, dim))
+    chi2 = 0.0
+    expected = 0.0
+    rot_res, tra_res = [], []
+    eye6 = np.eye(6)
+    for p in use_pairs:
+        A = poses.to_pose3(pairs.A[p])
+        B = poses.to_pose3(pairs.B[p])
+        cov = factors.motion_covariance(A, B, s_dev[:3], s_dev[3:], s_rob[:3], s_rob[3:], X)
+        W = np.linalg.inv(cov)
+        Hl: list = []
+        e = factors.handeye_error(A, B, X, X, Hl)
+        J = np.zeros((6, dim))
+        J[:, :6] = Hl[0] + Hl[1]
+        m2 = float(e @ W @ e)
+        w = _huber_weight(math.sqrt(m2), k_huber)
+        JW = w * J.T @ W
+        H_motion += JW @ J
+        chi2 += w * m2
+        expected += w * 6.0
+        rot_res.append(np.linalg.norm(e[:3]))
+        tra_res.append(np.linalg.norm(e[3:]))
+        i, j = pairs.i[p], pairs.j[p]
+        infl_dev[j] -= JW
+        infl_dev[i] += JW @ B.inverse().AdjointMap()
+        infl_rob[j] += JW @ Ad_Xinv
+        infl_rob[i] -= JW @ Ad_Xinv @ A.inverse().AdjointMap()
+    W_world = np.diag(1.0 / (s_dev**2 + s_rob**2))
+    for k in stretches.samples:
+        s = stretches.label[k]
+        Hl = []
+        e = world_error(samples.map_T_device[k], samples.odom_T_mount[k], Ys[s], X, Hl)
+        J = np.zeros((6, dim))
+        J[:, :6] = Hl[1]
+        J[:, 6 + 6 * s: 12 + 6 * s] = Hl[0]
+        m2 = float(e @ W_world @ e)
+        w = _huber_weight(math.sqrt(m2), k_huber)
+        JW = w * J.T @ W_world
+        H_motion += JW @ J
+        chi2 += w * m2
+        expected += w * 6.0
+        rot_res.append(np.linalg.norm(e[:3]))
+        tra_res.append(np.linalg.norm(e[3:]))
+        infl_dev[k] -= JW @ eye6
+        infl_rob[k] += JW @ Ad_Xinv
+    H_floor = np.zeros((dim, dim))
+    floor_term = np.zeros((dim, dim))
+    heights = []
+    Wf = np.diag(1.0 / floor_sigmas**2)
+    for k in floor_idx:
+        plane = samples.floor[k]
+        Hl = []
+        r = factors.floor_error(samples.map_T_device[k], X, samples.footprint_T_mount[k], plane[:3],
+                                float(plane[3]), Hl)
+        J = np.zeros((3, dim))
+        J[:, :6] = Hl[0]
+        m2 = float(r @ Wf @ r)
+        w = _huber_weight(math.sqrt(m2), k_huber)
+        JW = w * J.T @ Wf
+        H_floor += JW @ J
+        chi2 += w * m2
+        expected += w * 3.0
+        heights.append(r[0])
+        floor_term += JW @ np.diag(floor_sigmas**2) @ JW.T  # the floor's own error
+        infl_dev[k] -= JW @ Hl[0]  # D Exp(eta) X^-1 = D (X Exp(-eta))^-1
+    H_prior = np.zeros((dim, dim))
+    if config.extrinsic_guess is not None:
+        H_prior[:6, :6] = np.diag(1.0 / PRIOR_SIGMAS**2)
+    H_total = H_motion + H_floor + H_prior + np.eye(dim) / REGULARISER_SIGMA**2
+    meat = (np.einsum("nij,jk,nlk->il", infl_dev, S_dev, infl_dev)
+            + np.einsum("nij,jk,nlk->il", infl_rob, S_rob, infl_rob) + floor_term + H_prior)
+    H_inv = np.linalg.inv(H_total)
+    covariance = (H_inv @ meat @ H_inv)[:6, :6]
+    return _Terms(
+        H_motion=H_motion, H_floor=H_floor, H_prior=H_prior, covariance=covariance,
+        chi2=chi2, expected_chi2=expected,
+        rotation_rms=float(np.sqrt(np.mean(np.square(rot_res)))) if rot_res else 0.0,
+        translation_rms=float(np.sqrt(np.mean(np.square(tra_res)))) if tra_res else 0.0,
+        floor_height_rms=float(np.sqrt(np.mean(np.square(heights)))) if heights else float("nan"),
+    )
+
+
+def observability(X: gtsam.Pose3, terms: _Terms) -> dict[str, str]:
+    """Per parameter (mount axes): the first source whose information determines it.
+
+    The information on X (the Y's marginalised out) of motion, then motion +
+    floor, then + prior, is inverted (with a regulariser standing for
+    "nothing") and each parameter's std is compared with
+    DETERMINED_TRANSLATION / DETERMINED_ROTATION.
+    """
+    levels = [
+        ("motion", terms.H_motion),
+        ("floor", terms.H_motion + terms.H_floor),
+        ("prior", terms.H_motion + terms.H_floor + terms.H_prior),
+    ]
+    thresholds = np.array([DETERMINED_TRANSLATION] * 3 + [DETERMINED_ROTATION] * 3)
+    result = {p: "unobservable" for p in PARAMETERS}
+    for name, H in levels:
+        H_x = _schur_x(H)
+        cov = covariance_in_mount_axes(X, np.linalg.inv(H_x + np.eye(6) / REGULARISER_SIGMA**2))
+        std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        for k, p in enumerate(PARAMETERS):
+            if result[p] == "unobservable" and std[k] < thresholds[k]:
+                result[p] = name
+    return result
+
+
+def calibrate(samples: Samples, config: Config) -> CalibrationResult:
+    """Estimate X = mount_T_device from a session's motions (and floor).
+
+    Raises:
+        CalibrationError: too few informative motions to start.
+    """
+    start = time.perf_counter()
+    pairs = select_pairs(samples, config)
+    summary = pairs.summary()
+    log.info("motion pairs: %s", ", ".join(f"{k} {v['count']}" for k, v in summary.items()))
+    if len(pairs) < 3:
+        raise CalibrationError(
+            f"only {len(pairs)} informative motion pairs in {len(samples)} samples: the robot must turn "
+            f"(>= {config.calibration.min_rotation} rad) or drive (>= {config.calibration.min_translation} m)"
+        )
+    X0, cf_info = closed_form_start(samples, pairs, config)
+    X, terms = refine(samples, pairs, X0, config)
+    obs = observability(X, terms)
+    scale = terms.chi2 / max(terms.expected_chi2 - 6.0, 1.0)
+    # The residuals say how good the noise settings were: scale the covariance by it.
+    cov = covariance_in_mount_axes(X, terms.covariance) * max(scale, 0.05)
+    for k, p in enumerate(PARAMETERS):
+        if obs[p] == "unobservable":
+            cov[k, :] = 0.0
+            cov[:, k] = 0.0
+            cov[k, k] = UNDETERMINED_VARIANCE
+    residuals = {
+        "motion_rotation_rms": terms.rotation_rms,
+        "motion_translation_rms": terms.translation_rms,
+        "floor_height_rms": terms.floor_height_rms,
+        "noise_scale": float(math.sqrt(max(scale, 0.0))),
+    }
+    extra = {
+        "motions": summary,
+        "residuals": residuals,
+        "closed_form": {"translation": list(map(float, X0.translation())),
+                        "rotation_rank": cf_info["rotation_rank"], "used_floor": cf_info["used_floor"]},
+        "samples": len(samples),
+    }
+    calibration = Calibration(samples.mount_frame, X, cov, obs, extra)
+    elapsed = time.perf_counter() - start
+    log.info("calibrated in %.2f s from %d pairs; observability %s", elapsed, len(pairs), obs)
+    return CalibrationResult(calibration, pairs, X0, residuals, elapsed)
+
+
+def undetermined_message(calibration: Calibration) -> str:
+    """The exit-3 message: each undetermined parameter and the motion that would determine it."""
+    parts = [f"{p}: not determined: {HINTS[p]}" for p in calibration.undetermined]
+    return "; ".join(parts)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `slamcal calibrate`."""
+    parser.add_argument("session", type=Path, help="recorded session: rosbag2 folder (MCAP or SQLite3) or ROS 1 .bag")
+    parser.add_argument("--config", "-c", type=Path, required=True, help="slamcal config YAML")
+    parser.add_argument("--out", "-o", type=Path, required=True, help="calib.yaml to write")
+
+
+def main(args: argparse.Namespace) -> int:
+    """`slamcal calibrate SESSION --config C --out calib.yaml`."""
+    from estimator.kinematics import RobotModel
+    from estimator.session import read_session
+
+    config = Config.from_yaml(args.config)
+    robot = RobotModel(config.robot) if config.robot.urdf is not None else None
+    samples = read_session(args.session, config, robot)
+    if samples.report.counts:
+        print(samples.report.summary())
+    result = calibrate(samples, config)
+    write_calibration(result.calibration, args.out)
+    cal = result.calibration
+    X = cal.mount_T_device
+    print(f"motion pairs: " + ", ".join(f"{k} {v['count']}" for k, v in result.pairs.summary().items()))
+    print(f"X = mount_T_device: translation {np.round(X.translation(), 5).tolist()} m, "
+          f"rotation vector {np.round(gtsam.Rot3.Logmap(X.rotation()), 5).tolist()} rad")
+    print("std: " + ", ".join(f"{p} {s:.2e}" for p, s in cal.std.items()))
+    print("observability: " + ", ".join(f"{p} {o}" for p, o in cal.observability.items()))
+    print(f"motion residual RMS: {result.residuals['motion_rotation_rms']:.2e} rad, "
+          f"{result.residuals['motion_translation_rms']:.2e} m; wrote {args.out} in {result.seconds:.2f} s")
+    if cal.undetermined:
+        raise UndeterminedError(undetermined_message(cal))
+    return 0
