@@ -213,6 +213,86 @@ def _device_sigmas(config: Config) -> tuple[np.ndarray, np.ndarray]:
     return device, robot
 
 
+def _planar_increments(odom_T_footprint: np.ndarray) -> np.ndarray | None:
+    """(dx, dy, dyaw) between consecutive odometry poses, or None if the odometry is not planar."""
+    if odom_T_footprint is None or len(odom_T_footprint) < 2:
+        return None
+    R = odom_T_footprint[:, :3, :3]
+    if np.max(np.abs(R[:, 2, :2])) > 0.02 or np.max(np.abs(odom_T_footprint[:, 2, 3] - odom_T_footprint[0, 2, 3])) > 0.02:
+        return None  # rolls, pitches or climbs: not a planar base
+    rel = np.einsum("nji,njk->nik", odom_T_footprint[:-1], odom_T_footprint[1:])  # R^T of the first * second
+    rel_t = np.einsum("nji,nj->ni", R[:-1], odom_T_footprint[1:, :3, 3] - odom_T_footprint[:-1, :3, 3])
+    yaw = np.arctan2(rel[:, 1, 0], rel[:, 0, 0])
+    return np.column_stack([rel_t[:, 0], rel_t[:, 1], yaw])
+
+
+def _integrate(start: np.ndarray, inc: np.ndarray, distance_scale: float, turn_scale: float) -> np.ndarray:
+    """Re-integrate planar odometry increments with scale factors, (N, 4, 4)."""
+    yaw0 = math.atan2(start[1, 0], start[0, 0])
+    yaw = yaw0 + np.concatenate([[0.0], np.cumsum(inc[:, 2] * turn_scale)])
+    c, s = np.cos(yaw[:-1]), np.sin(yaw[:-1])
+    dx = distance_scale * (c * inc[:, 0] - s * inc[:, 1])
+    dy = distance_scale * (s * inc[:, 0] + c * inc[:, 1])
+    out = np.tile(np.eye(4), (len(yaw), 1, 1))
+    out[:, 0, 3] = start[0, 3] + np.concatenate([[0.0], np.cumsum(dx)])
+    out[:, 1, 3] = start[1, 3] + np.concatenate([[0.0], np.cumsum(dy)])
+    out[:, 2, 3] = start[2, 3]
+    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
+    return out
+
+
+def odometry_scales(samples: Samples, pairs: MotionPairs) -> tuple[float, float] | None:
+    """Distance and turning scale of wheel odometry, from invariants that do not involve X.
+
+    Whatever X is, a motion's rotation angle is the same for the robot and
+    the device (A = X B X^-1), and a pure translation has the same length.
+    Wheel odometry commonly turns and drives a fraction of a percent more or
+    less than the base did; left alone, that error biases the lever arm of
+    in-place turns by millimetres. Returns None when the base hardly moved
+    or its odometry is not planar.
+    """
+    from scipy.optimize import least_squares
+
+    inc = _planar_increments(samples.odom_T_footprint)
+    if inc is None or samples.footprint_T_mount is None:
+        return None
+    odom = samples.odom_T_footprint
+    base = np.einsum("nji,njk->nik", odom[pairs.i, :3, :3], odom[pairs.j, :3, :3])
+    base_turn = np.abs(np.arctan2(base[:, 1, 0], base[:, 0, 0]))
+    base_move = np.linalg.norm(odom[pairs.j, :3, 3] - odom[pairs.i, :3, 3], axis=1)
+    turning = base_turn > 0.2
+    driving = (base_turn < 0.01) & (base_move > 0.2) & (pairs.angle < 0.01)
+    if turning.sum() < 3 and driving.sum() < 3:
+        return None
+    angle_B = poses.angle_between(np.eye(4)[None], pairs.B)
+    length_B = np.linalg.norm(pairs.B[:, :3, 3], axis=1)
+    F = samples.footprint_T_mount
+
+    def residual(scales: np.ndarray) -> np.ndarray:
+        O = _integrate(odom[0], inc, scales[0], scales[1])
+        M = O @ F
+        A = np.einsum("nji,njk->nik", M[pairs.i], M[pairs.j])[:, :3, :3]
+        A_t = np.einsum("nji,nj->ni", M[pairs.i, :3, :3], M[pairs.j, :3, 3] - M[pairs.i, :3, 3])
+        cos = np.clip((np.trace(A, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+        r_turn = (np.arccos(cos) - angle_B)[turning] / 0.002
+        r_drive = (np.linalg.norm(A_t, axis=1) - length_B)[driving] / 0.003
+        return np.concatenate([r_turn, r_drive])
+
+    fit = least_squares(residual, np.array([1.0, 1.0]), loss="huber", f_scale=3.0, bounds=([0.8, 0.8], [1.2, 1.2]))
+    distance_scale = float(fit.x[0]) if driving.sum() >= 3 else 1.0
+    turn_scale = float(fit.x[1]) if turning.sum() >= 3 else 1.0
+    return distance_scale, turn_scale
+
+
+def rescale_odometry(samples: Samples, distance_scale: float, turn_scale: float) -> Samples:
+    """The samples with their odometry re-integrated at the given scales."""
+    import dataclasses
+
+    inc = _planar_increments(samples.odom_T_footprint)
+    O = _integrate(samples.odom_T_footprint[0], inc, distance_scale, turn_scale)
+    return dataclasses.replace(samples, odom_T_footprint=O, odom_T_mount=O @ samples.footprint_T_mount)
+
+
 def closed_form_start(samples: Samples, pairs: MotionPairs, config: Config) -> tuple[gtsam.Pose3, dict]:
     """The paper's closed form (Eqs. 8-15) from the pairs, no guess needed."""
     cal = config.calibration
@@ -547,6 +627,11 @@ def calibrate(samples: Samples, config: Config) -> CalibrationResult:
             f"only {len(pairs)} informative motion pairs in {len(samples)} samples: the robot must turn "
             f"(>= {config.calibration.min_rotation} rad) or drive (>= {config.calibration.min_translation} m)"
         )
+    scales = odometry_scales(samples, pairs)
+    if scales is not None and (abs(scales[0] - 1.0) > 1e-4 or abs(scales[1] - 1.0) > 1e-4):
+        log.info("odometry scales: distance %.5f, turning %.5f", *scales)
+        samples = rescale_odometry(samples, *scales)
+        pairs = select_pairs(samples, config)
     X0, cf_info = closed_form_start(samples, pairs, config)
     X, terms = refine(samples, pairs, X0, config)
     obs = observability(X, terms)
@@ -571,6 +656,8 @@ def calibrate(samples: Samples, config: Config) -> CalibrationResult:
                         "rotation_rank": cf_info["rotation_rank"], "used_floor": cf_info["used_floor"]},
         "samples": len(samples),
     }
+    if scales is not None:
+        extra["odometry"] = {"distance_scale": scales[0], "turn_scale": scales[1]}
     calibration = Calibration(samples.mount_frame, X, cov, obs, extra)
     elapsed = time.perf_counter() - start
     log.info("calibrated in %.2f s from %d pairs; observability %s", elapsed, len(pairs), obs)
