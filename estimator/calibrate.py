@@ -393,6 +393,8 @@ class _Terms:
     rotation_rms: float
     translation_rms: float
     floor_height_rms: float
+    rotation_median: float = 0.0
+    translation_median: float = 0.0
 
 
 def _floor_indices(samples: Samples, max_count: int = 300) -> np.ndarray:
@@ -584,6 +586,8 @@ def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, s
         rotation_rms=float(np.sqrt(np.mean(np.square(rot_res)))) if rot_res else 0.0,
         translation_rms=float(np.sqrt(np.mean(np.square(tra_res)))) if tra_res else 0.0,
         floor_height_rms=float(np.sqrt(np.mean(np.square(heights)))) if heights else float("nan"),
+        rotation_median=float(np.median(rot_res)) if rot_res else 0.0,
+        translation_median=float(np.median(tra_res)) if tra_res else 0.0,
     )
 
 
@@ -646,6 +650,8 @@ def calibrate(samples: Samples, config: Config) -> CalibrationResult:
     residuals = {
         "motion_rotation_rms": terms.rotation_rms,
         "motion_translation_rms": terms.translation_rms,
+        "motion_rotation_median": terms.rotation_median,
+        "motion_translation_median": terms.translation_median,
         "floor_height_rms": terms.floor_height_rms,
         "noise_scale": float(math.sqrt(max(scale, 0.0))),
     }
@@ -696,8 +702,10 @@ def main(args: argparse.Namespace) -> int:
           f"rotation vector {np.round(gtsam.Rot3.Logmap(X.rotation()), 5).tolist()} rad")
     print("std: " + ", ".join(f"{p} {s:.2e}" for p, s in cal.std.items()))
     print("observability: " + ", ".join(f"{p} {o}" for p, o in cal.observability.items()))
-    print(f"motion residual RMS: {result.residuals['motion_rotation_rms']:.2e} rad, "
-          f"{result.residuals['motion_translation_rms']:.2e} m; wrote {args.out} in {result.seconds:.2f} s")
+    res = result.residuals
+    print(f"motion residuals: RMS {res['motion_rotation_rms']:.2e} rad, {res['motion_translation_rms']:.2e} m; "
+          f"median {res['motion_rotation_median']:.2e} rad, {res['motion_translation_median']:.2e} m")
+    print(f"wrote {args.out} in {result.seconds:.2f} s")
     if cal.undetermined:
         raise UndeterminedError(undetermined_message(cal))
     return 0
