@@ -1,0 +1,423 @@
+"""Read a recorded session (rosbag2 MCAP or SQLite3, ROS 1 .bag) into aligned ``Samples``.
+
+The reader goes by header stamps, never by arrival: every stream is
+validated message by message (``estimator.validate``), sorted by stamp,
+de-duplicated, checked for gaps and (the device pose) relocalization jumps,
+and then the robot side is interpolated at each accepted device stamp:
+
+- joint positions linearly, per joint (joints no message names keep the
+  config's standing pose), then ``footprint_T_mount(q)`` by the URDF;
+- ``odom_T_footprint`` on SE(3) (no /odom topic: identity, the base did not move);
+- ``odom_T_mount = odom_T_footprint * footprint_T_mount``;
+- without ``robot.urdf``: ``odom_T_mount`` is the /mount/pose stream on SE(3);
+- the floor: the config's plane, else the latest /floor message logged at or
+  before the stamp, else the first one.
+
+Device poses the robot side cannot answer are dropped and counted under the
+device topic: ``outside_joint_span`` (before the first or after the last
+joint state or odometry message), ``outside_mount_span`` (likewise for
+/mount/pose), ``inside_gap`` (a robot stream was silent for more than
+``validation.max_gap`` around the stamp), ``inside_relocalization_jump``
+(between a jump away and the return). A new segment starts after a gap on any
+stream and at each relocalization jump or return. Other reasons
+(``wrong_type``, ``malformed``, ``out_of_order``, ``duplicate_stamp``, and the
+per-message ones of ``estimator.validate``) are counted under their own topic.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import struct
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from rosbags.highlevel import AnyReader
+from rosbags.serde import SerdeError
+
+from estimator import messages as msgs
+from estimator import poses
+from estimator import validate
+from estimator.config import Config, ValidationConfig
+from estimator.errors import SessionError
+from estimator.kinematics import RobotModel
+from estimator.messages import JointValue, PoseValue
+from estimator.samples import InputReport, Samples
+
+log = logging.getLogger(__name__)
+
+Deserializer = Callable[[bytes, str], object]  # (raw bytes, message type) -> message
+
+# What a damaged payload can make rosbags' deserialisers (CDR, ROS 1) raise.
+_DECODE_ERRORS = (SerdeError, struct.error, ValueError, IndexError, KeyError, TypeError,
+                  AttributeError, AssertionError, OverflowError, UnicodeDecodeError)
+
+
+@dataclass
+class _Raw:
+    """The messages of one topic in arrival order: (log time [s], raw bytes, connection)."""
+
+    expected: str
+    items: list[tuple[float, bytes, object]] = field(default_factory=list)
+
+
+@dataclass
+class _Stream:
+    """One topic's accepted values, sorted by stamp, without duplicate stamps."""
+
+    stamps: np.ndarray  # (K,) s
+    values: list  # the validated values, one per stamp
+    verdicts: list[str]  # validate.StreamOrder verdicts (OK, GAP, JUMP, RETURN)
+
+
+def read_session(path: str | Path, config: Config, robot: RobotModel | None = None) -> Samples:
+    """Validated, time-aligned samples from a session file.
+
+    Args:
+        path: a rosbag2 folder (MCAP or SQLite3), a rosbag2 storage file, or a ROS 1 ``.bag``.
+        config: the slamcal config (topics, robot, floor, validation).
+        robot: the kinematics; built from ``config.robot`` when None and the
+            config names a URDF.
+
+    Returns:
+        One sample per accepted device pose; ``report`` holds every rejection.
+
+    Raises:
+        SessionError: the path is missing or not a readable bag, or it yields
+            no usable device pose.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise SessionError(f"session not found: {path}")
+    if robot is None and config.robot.urdf is not None:
+        robot = RobotModel(config.robot)
+    topics = config.topics
+    wanted = {topics.device_pose: msgs.POSE_STAMPED}
+    if robot is not None:
+        wanted[topics.joint_states] = msgs.JOINT_STATE
+        wanted[topics.odom] = msgs.ODOMETRY
+    else:
+        wanted[topics.mount_pose] = msgs.POSE_STAMPED
+    if config.floor is None:
+        wanted[topics.floor] = msgs.PLANE
+    report = InputReport()
+    raw, deserialize = _read_raw(path, wanted, report)
+    vcfg = config.validation
+
+    device_values = _decode(raw[topics.device_pose], topics.device_pose, deserialize, report, msgs.pose_from_msg, vcfg)
+    if not device_values:
+        raise SessionError(
+            f"{path}: no usable device pose on {topics.device_pose} "
+            f"({len(raw[topics.device_pose].items)} messages){_why(report)}"
+        )
+    device = _order(device_values, topics.device_pose, report, vcfg, jumps=True)
+
+    n = len(device.stamps)
+    keep = np.ones(n, dtype=bool)
+    breaks = np.array([v != validate.OK for v in device.verdicts], dtype=bool)
+    _drop_inside_jumps(device, topics.device_pose, keep, report)
+
+    stamps = device.stamps
+    robot_streams: list[tuple[str, _Stream, str]] = []  # (topic, stream, span reason)
+    joints: _Stream | None = None
+    odom: _Stream | None = None
+    mount: _Stream | None = None
+    if robot is not None:
+        known = frozenset(robot.joint_names)
+        joint_values = _decode(raw[topics.joint_states], topics.joint_states, deserialize, report,
+                               msgs.joints_from_msg, vcfg, known)
+        if joint_values:
+            joints = _order(joint_values, topics.joint_states, report, vcfg)
+            robot_streams.append((topics.joint_states, joints, "outside_joint_span"))
+        else:
+            report.add(topics.joint_states, float("nan"), "no_messages",
+                       "no usable joint state: every joint keeps its standing pose")
+        odom_values = _decode(raw[topics.odom], topics.odom, deserialize, report, msgs.pose_from_msg, vcfg)
+        if odom_values:
+            odom = _order(odom_values, topics.odom, report, vcfg)
+            robot_streams.append((topics.odom, odom, "outside_joint_span"))
+    else:
+        mount_values = _decode(raw[topics.mount_pose], topics.mount_pose, deserialize, report, msgs.pose_from_msg, vcfg)
+        if not mount_values:
+            raise SessionError(
+                f"{path}: the config has no robot.urdf and the session has no usable "
+                f"{topics.mount_pose} (T_odom_mount) message{_why(report)}"
+            )
+        mount = _order(mount_values, topics.mount_pose, report, vcfg)
+        robot_streams.append((topics.mount_pose, mount, "outside_mount_span"))
+
+    for topic, stream, span_reason in robot_streams:
+        _drop_unanswered(stamps, stream, topic, span_reason, topics.device_pose, keep, breaks, report, vcfg)
+
+    idx = np.flatnonzero(keep)
+    if len(idx) == 0:
+        spans = "; ".join(f"{t} [{s.stamps[0]:.3f}, {s.stamps[-1]:.3f}]" for t, s, _ in robot_streams)
+        raise SessionError(
+            f"{path}: none of the {n} device poses lies inside the robot streams' span (device "
+            f"[{stamps[0]:.3f}, {stamps[-1]:.3f}] s; {spans} s: are the clocks offset?){_why(report)}"
+        )
+    at = stamps[idx]
+    map_T_device = poses.from_tq(
+        np.array([device.values[i].translation for i in idx]), np.array([device.values[i].quat_xyzw for i in idx])
+    ).reshape(-1, 4, 4)
+
+    footprint_T_mount = None
+    odom_T_footprint = None
+    joint_names: tuple[str, ...] = ()
+    joint_positions = None
+    if robot is not None:
+        joint_names, joint_positions = _interpolate_joints(joints, at)
+        footprint_T_mount = robot.footprint_T_mount_batch(joint_names, joint_positions)
+        if odom is not None:
+            odom_T_footprint = _interpolate_poses(odom, at)
+        else:
+            odom_T_footprint = np.tile(np.eye(4), (len(at), 1, 1))
+        odom_T_mount = odom_T_footprint @ footprint_T_mount
+        mount_frame = robot.mount_frame
+    else:
+        assert mount is not None
+        odom_T_mount = _interpolate_poses(mount, at)
+        mount_frame = config.robot.mount_frame
+
+    floor = _floor(raw.get(topics.floor), topics.floor, deserialize, report, config, at)
+    segment = _segments(keep, breaks, idx)
+    frames = collections.Counter(device.values[i].frame_id for i in idx if device.values[i].frame_id)
+    samples = Samples(
+        stamps=at,
+        map_T_device=map_T_device,
+        odom_T_mount=odom_T_mount,
+        footprint_T_mount=footprint_T_mount,
+        floor=floor,
+        segment=segment,
+        joint_names=joint_names,
+        joint_positions=joint_positions,
+        odom_T_footprint=odom_T_footprint,
+        map_frame=frames.most_common(1)[0][0] if frames else "map",
+        mount_frame=mount_frame,
+        report=report,
+    )
+    rejected = ", ".join(f"{r} {k}" for r, k in sorted(_reason_totals(report).items())) or "nothing"
+    log.info(
+        "%s: %d device poses -> %d samples in %d segments over %.1f s; rejected or noted: %s",
+        path, len(raw[topics.device_pose].items), len(at), int(segment[-1]) + 1, samples.duration, rejected,
+    )
+    return samples
+
+
+def _reason_totals(report: InputReport) -> dict[str, int]:
+    totals: collections.Counter = collections.Counter()
+    for (_, reason), k in report.counts.items():
+        totals[reason] += k
+    return dict(totals)
+
+
+def _why(report: InputReport) -> str:
+    totals = _reason_totals(report)
+    if not totals:
+        return ""
+    return "; input problems: " + ", ".join(f"{r} {k}" for r, k in sorted(totals.items()))
+
+
+def _read_raw(path: Path, wanted: dict[str, str], report: InputReport) -> tuple[dict[str, _Raw], Deserializer]:
+    """Every message of the wanted topics, raw, plus the deserialiser of the bag's format.
+
+    Messages of another type on a wanted topic are counted as ``wrong_type``.
+    """
+    raw = {topic: _Raw(expected) for topic, expected in wanted.items()}
+    try:
+        reader = AnyReader([path], default_typestore=msgs.TYPESTORE)
+        with reader:
+            good = []
+            wrong = []
+            for conn in reader.connections:
+                expected = wanted.get(conn.topic)
+                if expected is None:
+                    continue
+                (good if conn.msgtype == expected else wrong).append(conn)
+            if good:
+                for conn, t_ns, data in reader.messages(connections=good):
+                    raw[conn.topic].items.append((t_ns / 1e9, bytes(data), conn))
+            if wrong:
+                for conn, t_ns, _ in reader.messages(connections=wrong):
+                    report.add(conn.topic, t_ns / 1e9, "wrong_type",
+                               f"{conn.msgtype}, expected {wanted[conn.topic]}")
+            typestore = reader.typestore
+            is2 = reader.is2
+    except SessionError:
+        raise
+    except Exception as exc:  # any failure of a foreign file format is the file's
+        raise SessionError(f"{path}: not a readable bag ({type(exc).__name__}: {' '.join(str(exc).split())[:160]})") from None
+    if is2:
+        def deserialize(data: bytes, typename: str) -> object:
+            return typestore.deserialize_cdr(data, typename)
+    else:
+        def deserialize(data: bytes, typename: str) -> object:
+            return typestore.deserialize_ros1(data, typename)
+    return raw, deserialize
+
+
+def _decode(raw: _Raw, topic: str, deserialize: Deserializer, report: InputReport,
+            convert: Callable[[object], PoseValue | JointValue], vcfg: ValidationConfig,
+            known: frozenset[str] | None = None) -> list:
+    """Decoded, validated values of a topic in arrival order; failures counted."""
+    out = []
+    is_joint = raw.expected == msgs.JOINT_STATE
+    check_pose = validate.check_pose
+    check_joints = validate.check_joints
+    for log_time, data, _conn in raw.items:
+        try:
+            value = convert(deserialize(data, raw.expected))
+        except _DECODE_ERRORS as exc:
+            report.add(topic, log_time, "malformed",
+                       f"not a valid {raw.expected} ({type(exc).__name__}: {' '.join(str(exc).split())[:80]})")
+            continue
+        if is_joint:
+            value = check_joints(value, topic, report, vcfg, known)
+        else:
+            value = check_pose(value, topic, report, vcfg)
+        if value is not None:
+            out.append(value)
+    return out
+
+
+def _order(values: list, topic: str, report: InputReport, vcfg: ValidationConfig, jumps: bool = False) -> _Stream:
+    """Sort by header stamp, count out-of-order arrivals, drop duplicates, find gaps (and jumps)."""
+    arrival = np.array([v.stamp for v in values])
+    running = np.maximum.accumulate(arrival)
+    late = np.flatnonzero(arrival[1:] < running[:-1]) + 1
+    for i in late:
+        report.add(topic, float(arrival[i]), "out_of_order",
+                   f"arrived after stamp {running[i - 1]:.6f} s; reordered by stamp")
+    order = np.argsort(arrival, kind="stable")
+    checker = validate.StreamOrder(topic, report, vcfg, jumps=jumps)
+    stamps: list[float] = []
+    kept: list = []
+    verdicts: list[str] = []
+    for i in order:
+        v = values[i]
+        if jumps:
+            verdict = checker.check(v.stamp, v.translation.tolist(), v.quat_xyzw.tolist())
+        else:
+            verdict = checker.check(v.stamp)
+        if verdict in validate.DROPPED:
+            continue
+        stamps.append(v.stamp)
+        kept.append(v)
+        verdicts.append(verdict)
+    return _Stream(np.array(stamps), kept, verdicts)
+
+
+def _drop_inside_jumps(device: _Stream, topic: str, keep: np.ndarray, report: InputReport) -> None:
+    """Drop the device poses between each jump away and its return (they are in a wrong map frame)."""
+    start: int | None = None
+    for i, verdict in enumerate(device.verdicts):
+        if verdict == validate.JUMP and start is None:
+            start = i
+        elif verdict == validate.RETURN and start is not None:
+            t0, t1 = device.stamps[start], device.stamps[i]
+            for k in range(start, i):
+                report.add(topic, float(device.stamps[k]), "inside_relocalization_jump",
+                           f"between the jump at {t0:.6f} s and the return at {t1:.6f} s")
+            keep[start:i] = False
+            start = None
+
+
+def _drop_unanswered(stamps: np.ndarray, stream: _Stream, topic: str, span_reason: str, device_topic: str,
+                     keep: np.ndarray, breaks: np.ndarray, report: InputReport, vcfg: ValidationConfig) -> None:
+    """Drop device stamps outside a robot stream's span or inside one of its gaps."""
+    st = stream.stamps
+    outside = (stamps < st[0]) | (stamps > st[-1])
+    for i in np.flatnonzero(outside & keep):
+        report.add(device_topic, float(stamps[i]), span_reason,
+                   f"outside the {topic} span [{st[0]:.6f}, {st[-1]:.6f}] s")
+    keep &= ~outside
+    # A stream's gap starts a new segment even when no device pose falls inside it.
+    for k in np.flatnonzero(np.array([v == validate.GAP for v in stream.verdicts], dtype=bool)):
+        after = np.searchsorted(stamps, st[k], side="left")
+        if after < len(breaks):
+            breaks[after] = True
+    hi = np.clip(np.searchsorted(st, stamps, side="right"), 1, len(st) - 1) if len(st) > 1 else None
+    if hi is None:
+        return
+    left, right = st[hi - 1], st[hi]
+    inside = (right - left > vcfg.max_gap) & (stamps != left) & (stamps != right) & ~outside
+    for i in np.flatnonzero(inside & keep):
+        report.add(device_topic, float(stamps[i]), "inside_gap",
+                   f"{topic} silent from {left[i]:.6f} to {right[i]:.6f} s")
+    keep &= ~inside
+
+
+def _segments(keep: np.ndarray, breaks: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Segment numbers of the kept samples: a new one at a break or after dropped poses."""
+    event = np.cumsum(breaks | ~keep)
+    flag = np.zeros(len(idx), dtype=int)
+    if len(idx) > 1:
+        flag[1:] = (event[idx[1:]] - event[idx[:-1]]) > 0
+    return np.cumsum(flag)
+
+
+def _interpolate_joints(joints: _Stream | None, at: np.ndarray) -> tuple[tuple[str, ...], np.ndarray]:
+    """Joint positions at the stamps ``at`` [rad, m], linear per joint, in first-reported order."""
+    if joints is None:
+        return (), np.zeros((len(at), 0))
+    groups: dict[tuple[str, ...], list[JointValue]] = collections.defaultdict(list)
+    for v in joints.values:
+        groups[v.names].append(v)
+    series: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
+    for names, group in groups.items():
+        st = np.array([v.stamp for v in group])
+        pos = np.array([v.positions for v in group])
+        for j, name in enumerate(names):
+            s = series.setdefault(name, ([], []))
+            s[0].append(st)
+            s[1].append(pos[:, j])
+    names_out = tuple(series)
+    out = np.empty((len(at), len(names_out)))
+    for j, name in enumerate(names_out):
+        st = np.concatenate(series[name][0])
+        val = np.concatenate(series[name][1])
+        order = np.argsort(st, kind="stable")
+        st, val = st[order], val[order]
+        # No joint moves by more than pi between two readings: a larger step is
+        # a continuous joint wrapping around, which interpolation must not cross.
+        out[:, j] = np.interp(at, st, np.unwrap(val))
+    return names_out, out
+
+
+def _interpolate_poses(stream: _Stream, at: np.ndarray) -> np.ndarray:
+    """A pose stream (T_parent_child) interpolated on SE(3) at the stamps ``at``, (N, 4, 4)."""
+    T = poses.from_tq(np.array([v.translation for v in stream.values]),
+                      np.array([v.quat_xyzw for v in stream.values])).reshape(-1, 4, 4)
+    return poses.interpolate(stream.stamps, T, np.clip(at, stream.stamps[0], stream.stamps[-1]))
+
+
+def _floor(raw: _Raw | None, topic: str, deserialize: Deserializer, report: InputReport, config: Config,
+           at: np.ndarray) -> np.ndarray | None:
+    """The floor [a, b, c, d] in map (unit normal) at each stamp, (N, 4); None when there is none."""
+    if config.floor is not None:
+        coef = np.array([*config.floor.normal, config.floor.offset], dtype=float)
+        return np.tile(coef, (len(at), 1))
+    if raw is None:
+        return None
+    times: list[float] = []
+    coefs: list[np.ndarray] = []
+    for log_time, data, _conn in raw.items:
+        try:
+            value = msgs.plane_from_msg(deserialize(data, raw.expected))
+        except _DECODE_ERRORS as exc:
+            report.add(topic, log_time, "malformed", f"not a valid {raw.expected} ({type(exc).__name__})")
+            continue
+        value = validate.check_plane(value, topic, report, config.validation, log_time)
+        if value is not None:
+            times.append(log_time)
+            coefs.append(value.coef)
+    if not coefs:
+        return None
+    order = np.argsort(times, kind="stable")
+    ft = np.asarray(times)[order]
+    fc = np.asarray(coefs)[order]
+    pick = np.clip(np.searchsorted(ft, at, side="right") - 1, 0, len(ft) - 1)
+    return fc[pick]
+

@@ -1,0 +1,262 @@
+"""Plain pose trajectories (TUM, CSV) in and out, and `slamcal import`.
+
+Two formats, one pose per line, stamps in seconds, metres, quaternion xyzw:
+
+- TUM: ``stamp tx ty tz qx qy qz qw``, whitespace-separated, ``#`` comments
+  (what ``evo`` reads and writes);
+- CSV: ``t, x, y, z, qx, qy, qz, qw``, comma-separated, no header (the
+  layout of the ETH Zurich hand-eye datasets in ``data/real/``).
+
+``slamcal import`` turns two of them, the mount's (``T_odom_mount``) and the
+device's (``T_map_device``), into a session that ``slamcal calibrate`` reads:
+``DIR/session`` (rosbag2 MCAP: ``/device/pose`` in frame ``map``,
+``/mount/pose`` in frame ``odom``) and ``DIR/config.yaml`` (no robot.urdf).
+Rows are sorted by stamp and repeated stamps dropped (the first row kept);
+both are counted and reported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from estimator import poses
+from estimator import validate
+from estimator.bagio import SessionWriter
+from estimator.config import Config, TopicsConfig, ValidationConfig
+from estimator.errors import InputError, SessionError
+from estimator.messages import PoseValue
+from estimator.samples import InputReport
+
+log = logging.getLogger(__name__)
+
+FORMATS = ("tum", "csv")
+DEVICE_FRAME = "map"  # header.frame_id of the imported device poses
+MOUNT_FRAME = "odom"  # header.frame_id of the imported mount poses
+
+
+def _parse_rows(path: Path, fmt: str) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of a pose file in file order: (K, 8) values and (K,) line numbers.
+
+    Raises:
+        InputError: the file is missing or a line is not 8 finite numbers.
+    """
+    if fmt not in FORMATS:
+        raise InputError(f"unknown trajectory format '{fmt}' (known: {', '.join(FORMATS)})")
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"trajectory file not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read: {exc}") from None
+    rows: list[list[float]] = []
+    lines: list[int] = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        body = line.split("#", 1)[0].strip() if fmt == "tum" else line.strip()
+        if not body:
+            continue
+        fields = body.split() if fmt == "tum" else [f.strip() for f in body.split(",")]
+        if len(fields) != 8:
+            layout = "stamp tx ty tz qx qy qz qw" if fmt == "tum" else "t, x, y, z, qx, qy, qz, qw"
+            raise InputError(f"{path}:{number}: expected 8 values ({layout}), got {len(fields)}: {line.strip()[:80]!r}")
+        try:
+            values = [float(f) for f in fields]
+        except ValueError:
+            raise InputError(f"{path}:{number}: not a number in {line.strip()[:80]!r}") from None
+        if not all(np.isfinite(values)):
+            raise InputError(f"{path}:{number}: NaN or infinite value in {line.strip()[:80]!r}")
+        rows.append(values)
+        lines.append(number)
+    if not rows:
+        raise InputError(f"{path}: no poses in the file")
+    return np.array(rows), np.array(lines)
+
+
+def _load(path: Path, fmt: str, report: InputReport | None,
+          config: ValidationConfig | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Stamps (N,), translations (N, 3) and unit quaternions xyzw (N, 4), sorted and unique."""
+    config = config or ValidationConfig()
+    report = report if report is not None else InputReport()
+    rows, lines = _parse_rows(path, fmt)
+    topic = str(path)
+    stamps = rows[:, 0]
+    running = np.maximum.accumulate(stamps)
+    for i in np.flatnonzero(stamps[1:] < running[:-1]) + 1:
+        report.add(topic, float(stamps[i]), "out_of_order",
+                   f"line {lines[i]} comes after stamp {running[i - 1]:.6f}; sorted by stamp")
+    order = np.argsort(stamps, kind="stable")
+    rows, lines = rows[order], lines[order]
+    repeat = np.zeros(len(rows), dtype=bool)
+    repeat[1:] = rows[1:, 0] == rows[:-1, 0]
+    for i in np.flatnonzero(repeat):
+        report.add(topic, float(rows[i, 0]), "duplicate_stamp", f"line {lines[i]} repeats a stamp; dropped")
+    rows, lines = rows[~repeat], lines[~repeat]
+    quats = np.empty((len(rows), 4))
+    for i, row in enumerate(rows):
+        probe = InputReport()
+        value = validate.check_pose(PoseValue(float(row[0]), "file", row[1:4], row[4:8]), topic, probe, config)
+        if value is None:
+            reason = probe.rejections[0]
+            raise InputError(f"{path}:{lines[i]}: {reason.reason.replace('_', ' ')}: {reason.detail}")
+        report.merge(probe)
+        quats[i] = value.quat_xyzw
+    return rows[:, 0].copy(), rows[:, 1:4].copy(), quats
+
+
+def read_trajectory(
+    path: str | Path, fmt: str = "tum", report: InputReport | None = None,
+    config: ValidationConfig | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A trajectory T_parent_child from a TUM or CSV file, sorted, one pose per stamp.
+
+    Rows out of stamp order are sorted (counted as ``out_of_order``), repeated
+    stamps dropped keeping the first row (``duplicate_stamp``), quaternions
+    normalised within ``quaternion_tolerance`` (``quaternion_normalised``).
+    Events go to ``report`` under the file's path, by stamp.
+
+    Returns:
+        stamps (N,) [s], strictly increasing, and T (N, 4, 4) [m].
+
+    Raises:
+        InputError: a line that is not 8 finite numbers, or a quaternion that
+            is zero or too far from unit length (naming the file and line).
+    """
+    stamps, t, q = _load(Path(path), fmt, report, config)
+    return stamps, poses.from_tq(t, q).reshape(-1, 4, 4)
+
+
+def read_tum(path: str | Path, report: InputReport | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A TUM file (``stamp tx ty tz qx qy qz qw``) as stamps (N,) [s] and T (N, 4, 4).
+
+    See ``read_trajectory`` for sorting, duplicates and errors.
+    """
+    return read_trajectory(path, "tum", report)
+
+
+def write_tum(path: str | Path, stamps: np.ndarray, T: np.ndarray, header: str = "") -> Path:
+    """Write a trajectory T_parent_child as TUM, atomically (temp file + rename).
+
+    Numbers are written in the shortest form that reads back to the same
+    float, so a round trip is exact.
+
+    Args:
+        path: the file to write (replaced if it exists).
+        stamps: (N,) [s], strictly increasing.
+        T: (N, 4, 4) transforms [m].
+        header: optional comment text (each line written after ``# ``).
+
+    Raises:
+        InputError: stamps not strictly increasing, or shapes that disagree.
+    """
+    path = Path(path)
+    stamps = np.asarray(stamps, dtype=float).reshape(-1)
+    T = np.asarray(T, dtype=float).reshape(-1, 4, 4)
+    if len(stamps) != len(T):
+        raise InputError(f"{path}: {len(stamps)} stamps but {len(T)} poses")
+    if np.any(np.diff(stamps) <= 0):
+        raise InputError(f"{path}: TUM stamps must be strictly increasing")
+    t, q = poses.to_tq(T)
+    t = t.reshape(-1, 3)
+    q = q.reshape(-1, 4)
+    out = [f"# {line}\n" for line in header.splitlines()]
+    table = np.column_stack([stamps, t, q]).tolist()
+    out.extend(" ".join(map(repr, row)) + "\n" for row in table)
+    _atomic_write(path, "".join(out))
+    return path
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def import_trajectories(
+    mount: str | Path, device: str | Path, fmt: str, out: str | Path, force: bool = False,
+    report: InputReport | None = None,
+) -> Path:
+    """Two trajectories into a session ``out/session`` and its config ``out/config.yaml``.
+
+    Args:
+        mount: T_odom_mount, the robot side (a file in ``fmt``).
+        device: T_map_device, the SLAM device (a file in ``fmt``).
+        fmt: ``tum`` or ``csv``.
+        out: the folder to write into (created).
+        force: replace an existing ``session`` and ``config.yaml`` there.
+        report: filled with the rows sorted, de-duplicated or normalised.
+
+    Returns:
+        The session folder.
+
+    Raises:
+        InputError: a bad line (file and line named); nothing is written.
+        SessionError: the output exists and ``force`` is off.
+    """
+    mount, device, out = Path(mount), Path(device), Path(out)
+    report = report if report is not None else InputReport()
+    session = out / "session"
+    config_path = out / "config.yaml"
+    if not force:
+        for existing in (session, config_path):
+            if existing.exists():
+                raise SessionError(f"{existing} exists already (use --force to replace it)")
+    mount_stamps, mount_t, mount_q = _load(mount, fmt, report, None)
+    device_stamps, device_t, device_q = _load(device, fmt, report, None)
+    topics = TopicsConfig()
+    out.mkdir(parents=True, exist_ok=True)
+    with SessionWriter(session, overwrite=force) as writer:
+        for topic, frame, stamps, t, q in (
+            (topics.device_pose, DEVICE_FRAME, device_stamps, device_t, device_q),
+            (topics.mount_pose, MOUNT_FRAME, mount_stamps, mount_t, mount_q),
+        ):
+            for k in range(len(stamps)):
+                writer.device_pose(topic, float(stamps[k]), frame, t[k], q[k])
+    text = (
+        "# slamcal config of a session made by `slamcal import` from two plain trajectories:\n"
+        f"#   {topics.mount_pose} (T_odom_mount, frame '{MOUNT_FRAME}'): {mount.resolve()}\n"
+        f"#   {topics.device_pose} (T_map_device, frame '{DEVICE_FRAME}'): {device.resolve()}\n"
+        "# There is no robot.urdf, so no footprint: only `slamcal calibrate` applies.\n"
+    )
+    body = {"robot": {"urdf": None, "mount_frame": "mount"},
+            "topics": {"device_pose": topics.device_pose, "mount_pose": topics.mount_pose}}
+    _atomic_write(config_path, text + yaml.safe_dump(body, sort_keys=False))
+    Config.from_yaml(config_path)  # what we wrote must read back
+    log.info("imported %d mount and %d device poses into %s", len(mount_stamps), len(device_stamps), session)
+    return session
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `slamcal import`."""
+    parser.add_argument("--mount", required=True, type=Path, help="T_odom_mount poses of the mount (robot side)")
+    parser.add_argument("--device", required=True, type=Path, help="T_map_device poses of the SLAM device")
+    parser.add_argument("--format", choices=FORMATS, default=None,
+                        help="tum (stamp tx ty tz qx qy qz qw) or csv (t, x, y, z, qx, qy, qz, qw, no header);"
+                             " default: csv for .csv files, else tum")
+    parser.add_argument("--out", required=True, type=Path, help="folder for session/ and config.yaml")
+    parser.add_argument("--force", action="store_true", help="replace an existing session and config")
+
+
+def main(args: argparse.Namespace) -> int:
+    """`slamcal import`: print what was written and what was fixed on the way."""
+    fmt = args.format or ("csv" if args.mount.suffix.lower() == ".csv" else "tum")
+    report = InputReport()
+    session = import_trajectories(args.mount, args.device, fmt, args.out, force=args.force, report=report)
+    print(f"wrote {session} and {args.out / 'config.yaml'}")
+    for path in (args.mount, args.device):
+        fixed = {reason: report.count(reason, str(path))
+                 for reason in ("out_of_order", "duplicate_stamp", "quaternion_normalised")}
+        notes = ", ".join(f"{n} {reason.replace('_', ' ')}" for reason, n in fixed.items() if n)
+        print(f"  {path}: {notes or 'nothing to fix'}")
+    return 0

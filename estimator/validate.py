@@ -1,0 +1,387 @@
+"""Per-message input checks, shared by the session reader and the daemon.
+
+Each ``check_*`` function takes a decoded value (``estimator.messages``), the
+topic it came on, an ``InputReport`` and the ``ValidationConfig``; it returns
+the clean value (normalised where the contract allows it) or ``None``, and
+records every rejection or repair in the report as (topic, stamp, reason,
+detail). Reasons are short stable names:
+
+==========================  ===============================================
+reason                      meaning (kept / dropped)
+==========================  ===============================================
+``nan``                     a NaN or inf component (dropped; for joints only
+                            the affected joints are dropped)
+``bad_stamp``               a negative or non-finite header stamp (dropped)
+``zero_quaternion``         a quaternion of (near) zero length (dropped)
+``quaternion_not_unit``     | |q| - 1 | beyond ``quaternion_tolerance`` (dropped)
+``quaternion_normalised``   | |q| - 1 | within the tolerance but above 1e-6:
+                            normalised (kept)
+``empty_frame_id``          a pose whose header.frame_id is empty (kept)
+``joint_length_mismatch``   JointState names and positions differ in length
+                            (dropped)
+``empty_joint_state``       a JointState without any joint (dropped)
+``duplicate_joint``         a joint named twice in one message (first kept)
+``unknown_joint``           joints the URDF lacks, named in the detail (those
+                            joints dropped, the known ones kept)
+``zero_normal``             a floor plane with a zero normal (dropped)
+``duplicate_stamp``         a stamp equal to the previous one on the stream
+                            (dropped; ``StreamOrder``)
+``out_of_order``            a stamp before the previous one (dropped online;
+                            ``StreamOrder``)
+``gap``                     a silence longer than ``max_gap``, reported at the
+                            stamp where it began (the message after it is
+                            kept and starts a new segment)
+``relocalization_jump``     the device pose jumps away faster than
+                            ``jump_speed`` / ``jump_angular_speed`` (kept)
+``relocalization_return``   the device pose jumps back where it was before
+                            the jump away (kept)
+==========================  ===============================================
+
+Everything here runs per message in the daemon: plain Python floats and
+``math``, no numpy or scipy objects on the common path (a few microseconds a
+call).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from estimator.config import ValidationConfig
+from estimator.messages import JointValue, PlaneValue, PoseValue
+from estimator.samples import InputReport
+
+# A quaternion closer than this to unit length is normalised without a note
+# (float32 sources and text files differ from 1 by ~1e-7).
+UNIT_QUIET = 1e-6
+# Below these a step is never a relocalization jump, whatever its speed: at
+# high message rates, sensor noise alone can exceed the speed limits [m, rad].
+MIN_JUMP_TRANSLATION = 0.02
+MIN_JUMP_ROTATION = 0.02
+# A jump step is also this many times longer than the device's last normal step.
+JUMP_FACTOR = 3.0
+
+# StreamOrder.check verdicts.
+OK = "ok"
+GAP = "gap"
+JUMP = "relocalization_jump"
+RETURN = "relocalization_return"
+DUPLICATE = "duplicate_stamp"
+OUT_OF_ORDER = "out_of_order"
+DROPPED = (DUPLICATE, OUT_OF_ORDER)
+
+
+def _all_finite(values: list[float]) -> bool:
+    for v in values:
+        if not math.isfinite(v):
+            return False
+    return True
+
+
+def _stamp_ok(stamp: float, topic: str, report: InputReport) -> bool:
+    if not math.isfinite(stamp):
+        report.add(topic, float("nan"), "nan", f"header stamp is {stamp}")
+        return False
+    if stamp < 0.0:
+        report.add(topic, stamp, "bad_stamp", f"negative header stamp {stamp:.9f} s")
+        return False
+    return True
+
+
+def check_pose(value: PoseValue, topic: str, report: InputReport, config: ValidationConfig) -> PoseValue | None:
+    """A pose (T_frame_id_child: translation [m], quaternion xyzw) checked and normalised.
+
+    Returns:
+        The pose with a unit quaternion (the same object when nothing changed),
+        or None when it is rejected.
+    """
+    stamp = value.stamp
+    if not _stamp_ok(stamp, topic, report):
+        return None
+    t = value.translation.tolist()
+    q = value.quat_xyzw.tolist()
+    if len(t) != 3 or len(q) != 4:
+        report.add(topic, stamp, "nan", f"expected 3 + 4 pose values, got {len(t)} + {len(q)}")
+        return None
+    if not (_all_finite(t) and _all_finite(q)):
+        report.add(topic, stamp, "nan", f"position {t}, orientation xyzw {q}")
+        return None
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if norm < 1e-9:
+        report.add(topic, stamp, "zero_quaternion", "orientation is (0, 0, 0, 0)")
+        return None
+    off = abs(norm - 1.0)
+    if off > config.quaternion_tolerance:
+        report.add(topic, stamp, "quaternion_not_unit",
+                   f"|q| = {norm:.6f}, expected 1 +- {config.quaternion_tolerance}")
+        return None
+    if not value.frame_id:
+        report.add(topic, stamp, "empty_frame_id", "header.frame_id is empty")
+    if off <= 1e-15:
+        return value
+    if off > UNIT_QUIET:
+        report.add(topic, stamp, "quaternion_normalised", f"|q| = {norm:.6f}, normalised")
+    quat = np.array([q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm])
+    return PoseValue(stamp, value.frame_id, value.translation, quat, value.child_frame_id)
+
+
+def check_joints(
+    value: JointValue,
+    topic: str,
+    report: InputReport,
+    config: ValidationConfig,
+    known: frozenset[str] | set[str] | None = None,
+) -> JointValue | None:
+    """A JointState checked: the joints that are finite and known, by name [rad, m].
+
+    Args:
+        known: the joint names the robot model has; None accepts any name.
+
+    Returns:
+        The message restricted to its good joints (the same object when all are
+        good), or None when nothing usable is left.
+    """
+    stamp = value.stamp
+    if not _stamp_ok(stamp, topic, report):
+        return None
+    names = value.names
+    positions = value.positions.tolist()
+    if len(names) != len(positions):
+        report.add(topic, stamp, "joint_length_mismatch",
+                   f"{len(names)} names but {len(positions)} positions")
+        return None
+    if not names:
+        report.add(topic, stamp, "empty_joint_state", "no joints in the message")
+        return None
+    bad_nan: list[str] = []
+    unknown: list[str] = []
+    seen: set[str] = set()
+    duplicate: list[str] = []
+    keep: list[int] = []
+    for i, name in enumerate(names):
+        if name in seen:
+            duplicate.append(name)
+            continue
+        seen.add(name)
+        if known is not None and name not in known:
+            unknown.append(name)
+        elif not math.isfinite(positions[i]):
+            bad_nan.append(name)
+        else:
+            keep.append(i)
+    if duplicate:
+        report.add(topic, stamp, "duplicate_joint", "named twice: " + ", ".join(duplicate))
+    if unknown:
+        report.add(topic, stamp, "unknown_joint", "not in the robot model: " + ", ".join(unknown))
+    if bad_nan:
+        report.add(topic, stamp, "nan", "position not finite: " + ", ".join(bad_nan))
+    if not keep:
+        return None
+    if len(keep) == len(names):
+        return value
+    return JointValue(stamp, tuple(names[i] for i in keep), np.array([positions[i] for i in keep]))
+
+
+def check_plane(
+    value: PlaneValue, topic: str, report: InputReport, config: ValidationConfig, stamp: float
+) -> PlaneValue | None:
+    """A floor plane [a, b, c, d] (a x + b y + c z + d = 0 in map) scaled to a unit normal.
+
+    Args:
+        stamp: the time to report it under [s] (a Plane has no header: the log time).
+    """
+    coef = value.coef.tolist()
+    if len(coef) != 4 or not _all_finite(coef):
+        report.add(topic, stamp, "nan", f"plane coefficients {coef}")
+        return None
+    norm = math.sqrt(coef[0] * coef[0] + coef[1] * coef[1] + coef[2] * coef[2])
+    if norm < 1e-9:
+        report.add(topic, stamp, "zero_normal", f"plane normal ({coef[0]}, {coef[1]}, {coef[2]}) has no direction")
+        return None
+    if abs(norm - 1.0) <= 1e-15:
+        return value
+    return PlaneValue(np.array([c / norm for c in coef]))
+
+
+def _quat_angle(q1: tuple[float, ...], q2: tuple[float, ...]) -> float:
+    """Rotation angle [rad] between two unit quaternions (either order, xyzw)."""
+    dot = abs(q1[0] * q2[0] + q1[1] * q2[1] + q1[2] * q2[2] + q1[3] * q2[3])
+    return 2.0 * math.acos(min(1.0, dot))
+
+
+def _matrix(t: tuple[float, ...], q: tuple[float, ...]) -> np.ndarray:
+    """A (4, 4) transform from a translation and a unit quaternion xyzw (no scipy)."""
+    x, y, z, w = q
+    out = np.eye(4)
+    out[:3, :3] = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ]
+    out[:3, 3] = t
+    return out
+
+
+def _inverse(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+class StreamOrder:
+    """Stamp order, gaps and (for the device pose) relocalization jumps on one stream.
+
+    Feed every message of a stream, in arrival order, to ``check``; drop it
+    when the verdict is in ``DROPPED``. Events go to the report under the
+    stream's topic.
+
+    Jumps: a SLAM relocalization shifts the device's map frame, so the pose
+    leaps by an offset ``M`` (map_T_device becomes ``M * map_T_device``) and,
+    when the device finds its old map again, leaps back by ``M^-1``. A jump is
+    a step faster than ``jump_speed`` [m/s] or ``jump_angular_speed`` [rad/s]
+    that is also larger than ``MIN_JUMP_TRANSLATION`` / ``MIN_JUMP_ROTATION``
+    and ``JUMP_FACTOR`` times the device's last normal step (fast but smooth
+    motion is not a jump). While ``away`` (after a jump), a jump whose offset
+    undoes the accumulated offsets is a return: to within what the device
+    itself moves in those steps (judged from its last normal step), and never
+    leaving half the offset. Poses between the jump away and the return are in
+    a wrong frame; if no return comes, the jump re-anchored the map for good.
+
+    Args:
+        topic: the stream's topic, for the report.
+        report: where events are recorded.
+        config: max_gap [s], jump_speed [m/s], jump_angular_speed [rad/s].
+        jumps: detect relocalization jumps (pass translation and quaternion to ``check``).
+    """
+
+    __slots__ = ("topic", "report", "max_gap", "speed", "angular_speed", "jumps",
+                 "last_stamp", "_t", "_q", "away", "away_since", "_offset", "_anchor", "_slack_t", "_slack_r",
+                 "_v", "_w")
+
+    def __init__(self, topic: str, report: InputReport, config: ValidationConfig, jumps: bool = False) -> None:
+        self.topic = topic
+        self.report = report
+        self.max_gap = config.max_gap
+        self.speed = config.jump_speed
+        self.angular_speed = config.jump_angular_speed
+        self.jumps = jumps
+        self.last_stamp: float | None = None  # s, the last accepted stamp
+        self._t: tuple[float, ...] = ()
+        self._q: tuple[float, ...] = ()
+        self.away = False  # between a jump away and its return
+        self.away_since: float | None = None  # s, the stamp of the jump away
+        self._offset: np.ndarray | None = None  # (4, 4) accumulated left offset of the jumps while away
+        self._anchor: np.ndarray | None = None  # (3,) m, the device position before the jump away
+        self._slack_t = 0.0  # m the device itself may have moved in the steps inside the offset
+        self._slack_r = 0.0  # rad, likewise
+        self._v = 0.0  # m/s, the device's speed in its last normal step
+        self._w = 0.0  # rad/s, likewise
+
+    def reset(self) -> None:
+        """Forget the stream's history (after a clock jump, say)."""
+        self.last_stamp = None
+        self._t = ()
+        self._q = ()
+        self._v = 0.0
+        self._w = 0.0
+        self._end_away()
+
+    def _end_away(self) -> None:
+        self.away = False
+        self.away_since = None
+        self._offset = None
+        self._anchor = None
+        self._slack_t = 0.0
+        self._slack_r = 0.0
+
+    def check(self, stamp: float, translation: object = None, quat_xyzw: object = None) -> str:
+        """The verdict on the next message: OK, GAP, JUMP, RETURN (kept), DUPLICATE, OUT_OF_ORDER (drop).
+
+        Args:
+            stamp: the message's header stamp [s].
+            translation: (3,) [m] of the pose, when ``jumps`` is on.
+            quat_xyzw: (4,) unit quaternion of the pose, when ``jumps`` is on.
+        """
+        last = self.last_stamp
+        if last is not None:
+            if stamp == last:
+                self.report.add(self.topic, stamp, DUPLICATE, f"stamp {stamp:.9f} s repeated")
+                return DUPLICATE
+            if stamp < last:
+                self.report.add(self.topic, stamp, OUT_OF_ORDER,
+                                f"stamp {stamp:.9f} s is {last - stamp:.6f} s before the previous one")
+                return OUT_OF_ORDER
+        verdict = OK
+        dt = 0.0 if last is None else stamp - last
+        if last is not None and dt > self.max_gap:
+            # Reported where the silence began, like a fault one points at on a plot.
+            self.report.add(self.topic, last, GAP, f"{dt:.3f} s without messages, until {stamp:.6f} s")
+            verdict = GAP
+        self.last_stamp = stamp
+        if not self.jumps:
+            return verdict
+        t = tuple(translation)  # type: ignore[arg-type]
+        q = tuple(quat_xyzw)  # type: ignore[arg-type]
+        if self._t:
+            dist = math.dist(t, self._t)
+            angle = _quat_angle(q, self._q)
+            # A jump is fast and a discontinuity: far beyond the last normal step too
+            # (a device whipped around fast, but smoothly, is not relocalising).
+            fast = (dist > self.speed * dt and dist > MIN_JUMP_TRANSLATION
+                    and dist > JUMP_FACTOR * self._v * dt) or (
+                angle > self.angular_speed * dt and angle > MIN_JUMP_ROTATION
+                and angle > JUMP_FACTOR * self._w * dt
+            )
+            if fast:
+                verdict = self._jump(stamp, dt, t, q, dist, angle)
+            elif dt > 0.0:
+                self._v = dist / dt
+                self._w = angle / dt
+        self._t = t
+        self._q = q
+        return verdict
+
+    def _jump(self, stamp: float, dt: float, t: tuple[float, ...], q: tuple[float, ...],
+              dist: float, angle: float) -> str:
+        """Classify a fast step as a jump away or a return (rare: numpy is fine here)."""
+        before = _matrix(self._t, self._q)
+        after = _matrix(t, q)
+        step = after @ _inverse(before)  # left offset of this step, map axes
+        # What the device itself moved in this step, guessed from its last normal step.
+        slack_t = self._slack_t + self._v * dt
+        slack_r = self._slack_r + self._w * dt
+        if self.away and self._offset is not None and self._anchor is not None:
+            # For a map shift M, the offsets are M * D_away and D_return * M^-1: their product
+            # is only the device's own motion in those steps.
+            residual = step @ self._offset
+            point = np.asarray(t)
+            lever = float(np.linalg.norm(point - self._anchor))
+            moved = float(np.linalg.norm(residual[:3, :3] @ point + residual[:3, 3] - point))
+            res_angle = math.acos(max(-1.0, min(1.0, (np.trace(residual[:3, :3]) - 1.0) / 2.0)))
+            # A return undoes most of the offset: never accept a residual half as large as the
+            # offset itself, whatever the device's own motion (noisy poses would match anything).
+            offset_moved = float(np.linalg.norm(self._offset[:3, :3] @ point + self._offset[:3, 3] - point))
+            offset_angle = math.acos(max(-1.0, min(1.0, (np.trace(self._offset[:3, :3]) - 1.0) / 2.0)))
+            tol_angle = min(3.0 * slack_r, 0.5 * offset_angle) + MIN_JUMP_ROTATION
+            tol_dist = min(3.0 * (slack_t + slack_r * lever), 0.5 * offset_moved) + MIN_JUMP_TRANSLATION
+            if res_angle <= tol_angle and moved <= tol_dist:
+                since = self.away_since
+                self.report.add(self.topic, stamp, RETURN,
+                                f"back to {moved:.3f} m / {res_angle:.4f} rad of the map before the jump at "
+                                f"{since:.6f} s ({stamp - since:.3f} s away)")
+                self._end_away()
+                return RETURN
+            self._offset = step @ self._offset
+            self._slack_t, self._slack_r = slack_t, slack_r
+            self.report.add(self.topic, stamp, JUMP,
+                            f"{dist:.3f} m / {angle:.4f} rad in {dt:.4f} s (while away since {self.away_since:.6f} s)")
+            return JUMP
+        self.away = True
+        self.away_since = stamp
+        self._offset = step
+        self._anchor = np.asarray(self._t)
+        self._slack_t, self._slack_r = slack_t, slack_r
+        self.report.add(self.topic, stamp, JUMP, f"{dist:.3f} m / {angle:.4f} rad in {dt:.4f} s")
+        return JUMP
