@@ -19,6 +19,7 @@ Pipeline (paper Sec. III, then beyond it):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import time
@@ -51,7 +52,8 @@ DETERMINED_TRANSLATION = 0.02  # m: a parameter with a smaller std is determined
 DETERMINED_ROTATION = 0.02  # rad
 UNDETERMINED_VARIANCE = 1.0e6  # written for a parameter nothing determines
 PRIOR_SIGMAS = np.array([0.2, 0.2, 0.2, 0.05, 0.05, 0.05])  # [rot rad; trans m] of extrinsic_guess
-REGULARISER_SIGMA = 1.0e3  # keeps the solve defined along directions nothing determines
+REGULARISER_SIGMA = 1.0e3
+CHI6_MEDIAN_NORM = 2.3126  # median of |e| for a 6-D standard normal e (sqrt of chi2(6)'s median 5.348)  # keeps the solve defined along directions nothing determines
 
 # What would determine a parameter, by parameter: the hint in the exit-3 message.
 HINTS = {
@@ -395,6 +397,7 @@ class _Terms:
     floor_height_rms: float
     rotation_median: float = 0.0
     translation_median: float = 0.0
+    motion_whitened_median: float = 0.0  # median of |e| whitened, motion factors (2.31 for chi2(6) data)
 
 
 def _floor_indices(samples: Samples, max_count: int = 300) -> np.ndarray:
@@ -511,6 +514,7 @@ def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, s
     chi2 = 0.0
     expected = 0.0
     rot_res, tra_res = [], []
+    whitened: list[float] = []
     eye6 = np.eye(6)
     for p in use_pairs:
         A = poses.to_pose3(pairs.A[p])
@@ -522,6 +526,7 @@ def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, s
         J = np.zeros((6, dim))
         J[:, :6] = Hl[0] + Hl[1]
         m2 = float(e @ W @ e)
+        whitened.append(math.sqrt(m2))
         w = _huber_weight(math.sqrt(m2), k_huber)
         JW = w * J.T @ W
         H_motion += JW @ J
@@ -543,6 +548,7 @@ def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, s
         J[:, :6] = Hl[1]
         J[:, 6 + 6 * s: 12 + 6 * s] = Hl[0]
         m2 = float(e @ W_world @ e)
+        whitened.append(math.sqrt(m2))
         w = _huber_weight(math.sqrt(m2), k_huber)
         JW = w * J.T @ W_world
         H_motion += JW @ J
@@ -588,6 +594,7 @@ def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, s
         floor_height_rms=float(np.sqrt(np.mean(np.square(heights)))) if heights else float("nan"),
         rotation_median=float(np.median(rot_res)) if rot_res else 0.0,
         translation_median=float(np.median(tra_res)) if tra_res else 0.0,
+        motion_whitened_median=float(np.median(whitened)) if whitened else 0.0,
     )
 
 
@@ -638,6 +645,17 @@ def calibrate(samples: Samples, config: Config) -> CalibrationResult:
         pairs = select_pairs(samples, config)
     X0, cf_info = closed_form_start(samples, pairs, config)
     X, terms = refine(samples, pairs, X0, config)
+    # Noise the config did not expect (a noisier device, a tag tracker): the
+    # median whitened motion residual of chi2(6) data is 2.31. Far from it,
+    # rescale the input noise once so that the robust weights fit the data.
+    gain = terms.motion_whitened_median / CHI6_MEDIAN_NORM
+    if gain > 2.0 or 0.0 < gain < 0.5:
+        log.info("the motion residuals are %.2f x the configured noise: refining again with that noise", gain)
+        n = config.noise
+        config = dataclasses.replace(config, noise=dataclasses.replace(
+            n, device_translation=n.device_translation * gain, device_rotation=n.device_rotation * gain,
+            joint_position=n.joint_position * gain))
+        X, terms = refine(samples, pairs, X, config)
     obs = observability(X, terms)
     scale = terms.chi2 / max(terms.expected_chi2 - 6.0, 1.0)
     # The residuals say how good the noise settings were: scale the covariance by it.
@@ -653,7 +671,7 @@ def calibrate(samples: Samples, config: Config) -> CalibrationResult:
         "motion_rotation_median": terms.rotation_median,
         "motion_translation_median": terms.translation_median,
         "floor_height_rms": terms.floor_height_rms,
-        "noise_scale": float(math.sqrt(max(scale, 0.0))),
+        "noise_scale": float(math.sqrt(max(scale, 0.0)) * (gain if (gain > 2.0 or 0.0 < gain < 0.5) else 1.0)),
     }
     extra = {
         "motions": summary,

@@ -5,7 +5,10 @@ Two formats, one pose per line, stamps in seconds, metres, quaternion xyzw:
 - TUM: ``stamp tx ty tz qx qy qz qw``, whitespace-separated, ``#`` comments
   (what ``evo`` reads and writes);
 - CSV: ``t, x, y, z, qx, qy, qz, qw``, comma-separated, no header (the
-  layout of the ETH Zurich hand-eye datasets in ``data/real/``).
+  layout of the ETH Zurich hand-eye datasets in ``data/real/``);
+- OpenCV YAML station pairs (``opencv``): 4x4 matrices ``T1_i`` (mount)
+  and ``T2_i`` (device) of static stations i, no stamps (CamOdoCal's
+  ``TransformPairsInput.yml``); station i gets the stamp i seconds.
 
 ``slamcal import`` turns two of them, the mount's (``T_odom_mount``) and the
 device's (``T_map_device``), into a session that ``slamcal calibrate`` reads:
@@ -36,12 +39,52 @@ from estimator.samples import InputReport
 
 log = logging.getLogger(__name__)
 
-FORMATS = ("tum", "csv")
+FORMATS = ("tum", "csv", "opencv")
+# In an OpenCV-YAML file of hand-eye station pairs (CamOdoCal's TransformPairsInput.yml),
+# T1_i is the robot (mount in base) and T2_i the sensor side (tag in camera) of station i.
+OPENCV_PREFIX = {"mount": "T1", "device": "T2"}
 DEVICE_FRAME = "map"  # header.frame_id of the imported device poses
 MOUNT_FRAME = "odom"  # header.frame_id of the imported mount poses
 
 
-def _parse_rows(path: Path, fmt: str) -> tuple[np.ndarray, np.ndarray]:
+def _parse_opencv(path: Path, prefix: str) -> tuple[np.ndarray, np.ndarray]:
+    """Rows (K, 8) of the matrices ``<prefix>_<i>`` of an OpenCV YAML file, stamp = i [s]."""
+    from scipy.spatial.transform import Rotation
+
+    class _Loader(yaml.SafeLoader):
+        pass
+
+    _Loader.add_constructor("tag:yaml.org,2002:opencv-matrix", lambda loader, node: loader.construct_mapping(node, deep=True))
+    try:
+        text = path.read_text()
+    except (FileNotFoundError, OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read {path}: {exc}") from None
+    body = "\n".join(line for line in text.splitlines() if not line.startswith("%YAML"))
+    try:
+        data = yaml.load(body, Loader=_Loader)  # noqa: S506 - a SafeLoader with one extra tag
+    except yaml.YAMLError as exc:
+        raise InputError(f"{path}: not OpenCV YAML: {' '.join(str(exc).split())[:120]}") from None
+    rows, lines = [], []
+    for key, value in (data or {}).items():
+        if not (isinstance(key, str) and key.startswith(prefix + "_") and key[len(prefix) + 1:].isdigit()):
+            continue
+        try:
+            M = np.asarray(value["data"], dtype=float).reshape(4, 4)
+        except (KeyError, TypeError, ValueError):
+            raise InputError(f"{path}: {key} is not a 4x4 opencv-matrix") from None
+        if not np.all(np.isfinite(M)):
+            raise InputError(f"{path}: {key} holds NaN or inf")
+        q = Rotation.from_matrix(M[:3, :3]).as_quat()  # the nearest rotation to a noisy matrix
+        index = int(key[len(prefix) + 1:])
+        rows.append([float(index), *M[:3, 3], *q])
+        lines.append(index)
+    if not rows:
+        raise InputError(f"{path}: no matrices named {prefix}_<i>")
+    order = np.argsort([r[0] for r in rows])
+    return np.array(rows)[order], np.array(lines)[order]
+
+
+def _parse_rows(path: Path, fmt: str, role: str = "mount") -> tuple[np.ndarray, np.ndarray]:
     """The rows of a pose file in file order: (K, 8) values and (K,) line numbers.
 
     Raises:
@@ -49,6 +92,8 @@ def _parse_rows(path: Path, fmt: str) -> tuple[np.ndarray, np.ndarray]:
     """
     if fmt not in FORMATS:
         raise InputError(f"unknown trajectory format '{fmt}' (known: {', '.join(FORMATS)})")
+    if fmt == "opencv":
+        return _parse_opencv(path, OPENCV_PREFIX[role])
     try:
         text = path.read_text()
     except FileNotFoundError:
@@ -79,11 +124,11 @@ def _parse_rows(path: Path, fmt: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _load(path: Path, fmt: str, report: InputReport | None,
-          config: ValidationConfig | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+          config: ValidationConfig | None, role: str = "mount") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Stamps (N,), translations (N, 3) and unit quaternions xyzw (N, 4), sorted and unique."""
     config = config or ValidationConfig()
     report = report if report is not None else InputReport()
-    rows, lines = _parse_rows(path, fmt)
+    rows, lines = _parse_rows(path, fmt, role)
     topic = str(path)
     stamps = rows[:, 0]
     running = np.maximum.accumulate(stamps)
@@ -212,8 +257,8 @@ def import_trajectories(
         for existing in (session, config_path):
             if existing.exists():
                 raise SessionError(f"{existing} exists already (use --force to replace it)")
-    mount_stamps, mount_t, mount_q = _load(mount, fmt, report, None)
-    device_stamps, device_t, device_q = _load(device, fmt, report, None)
+    mount_stamps, mount_t, mount_q = _load(mount, fmt, report, None, "mount")
+    device_stamps, device_t, device_q = _load(device, fmt, report, None, "device")
     topics = TopicsConfig()
     out.mkdir(parents=True, exist_ok=True)
     with SessionWriter(session, overwrite=force) as writer:
@@ -231,6 +276,10 @@ def import_trajectories(
     )
     body = {"robot": {"urdf": None, "mount_frame": "mount"},
             "topics": {"device_pose": topics.device_pose, "mount_pose": topics.mount_pose}}
+    if fmt == "opencv":
+        # Static stations one second apart: neither a gap nor a jump between them.
+        text += "# Static stations (stamp = station number, s): gaps and jump checks relaxed.\n"
+        body["validation"] = {"max_gap": 1.5, "jump_speed": 1.0e6, "jump_angular_speed": 1.0e6}
     _atomic_write(config_path, text + yaml.safe_dump(body, sort_keys=False))
     Config.from_yaml(config_path)  # what we wrote must read back
     log.info("imported %d mount and %d device poses into %s", len(mount_stamps), len(device_stamps), session)
@@ -242,15 +291,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mount", required=True, type=Path, help="T_odom_mount poses of the mount (robot side)")
     parser.add_argument("--device", required=True, type=Path, help="T_map_device poses of the SLAM device")
     parser.add_argument("--format", choices=FORMATS, default=None,
-                        help="tum (stamp tx ty tz qx qy qz qw) or csv (t, x, y, z, qx, qy, qz, qw, no header);"
-                             " default: csv for .csv files, else tum")
+                        help="tum (stamp tx ty tz qx qy qz qw), csv (t, x, y, z, qx, qy, qz, qw, no header) or"
+                             " opencv (YAML station pairs: T1_i for --mount, T2_i for --device; give the same file"
+                             " twice); default: csv for .csv, opencv for .yml, else tum")
     parser.add_argument("--out", required=True, type=Path, help="folder for session/ and config.yaml")
     parser.add_argument("--force", action="store_true", help="replace an existing session and config")
 
 
 def main(args: argparse.Namespace) -> int:
     """`slamcal import`: print what was written and what was fixed on the way."""
-    fmt = args.format or ("csv" if args.mount.suffix.lower() == ".csv" else "tum")
+    suffix = args.mount.suffix.lower()
+    fmt = args.format or {".csv": "csv", ".yml": "opencv", ".yaml": "opencv"}.get(suffix, "tum")
     report = InputReport()
     session = import_trajectories(args.mount, args.device, fmt, args.out, force=args.force, report=report)
     print(f"wrote {session} and {args.out / 'config.yaml'}")
