@@ -258,7 +258,8 @@ def align_to_floor_batch(
         map_T_footprint_pred: (N, 4, 4) predicted footprints in `map`.
         map_T_device: (N, 4, 4) device poses, or (N, 3) origins; None if unused.
         map_T_mount: (N, 4, 4) mount poses, or (N, 3) origins; None if unused.
-        n, d, pivot, project: as in `align_to_floor` (one plane for all frames).
+        n, d, pivot, project: as in `align_to_floor`; `n` may also be (N, 3) and
+            `d` (N,): one plane per frame.
 
     Returns:
         (N, 4, 4) adjusted `map_T_footprint`.
@@ -276,8 +277,16 @@ def align_to_floor_batch(
     return _align_core(M, c, n, d, project)
 
 
-def _align_core(M: np.ndarray, c: np.ndarray, n: np.ndarray, d: float, project: bool) -> np.ndarray:
-    n, d = normalize_plane(n, d)
+def _align_core(M: np.ndarray, c: np.ndarray, n: np.ndarray, d: float | np.ndarray, project: bool) -> np.ndarray:
+    if np.ndim(n) == 2:  # one plane per frame
+        n = np.asarray(n, dtype=float)
+        norm = np.linalg.norm(n, axis=1)
+        if n.shape != (M.shape[0], 3) or np.any(~np.isfinite(norm)) or np.any(norm < 1e-12):
+            raise ValueError(f"per-frame plane normals must be ({M.shape[0]}, 3), finite and non-zero")
+        d = np.broadcast_to(np.asarray(d, dtype=float), (M.shape[0],)) / norm
+        n = n / norm[:, None]
+    else:
+        n, d = normalize_plane(n, d)
     R = M[:, :3, :3]
     p = M[:, :3, 3]
     z = R[:, :, 2] / np.linalg.norm(R[:, :, 2], axis=1, keepdims=True)
@@ -287,6 +296,9 @@ def _align_core(M: np.ndarray, c: np.ndarray, n: np.ndarray, d: float, project: 
     out[:, :3, :3] = R_a @ R
     p_new = c + np.einsum("nij,nj->ni", R_a, p - c)
     if project:
-        p_new -= (p_new @ n + d)[:, None] * n
+        if n.ndim == 2:
+            p_new -= (np.einsum("ij,ij->i", p_new, n) + d)[:, None] * n
+        else:
+            p_new -= (p_new @ n + d)[:, None] * n
     out[:, :3, 3] = p_new
     return out

@@ -1,0 +1,378 @@
+"""The online estimator (estimator.online) and the shared graph pieces (estimator.graph).
+
+Real GTSAM, real Pinocchio, sessions from the simulator (Pepper). Tolerances:
+the device pose noise is 1 mm / 0.5 mrad and the floor's tilt noise 1 mrad,
+which with the mount ~1.2 m above the floor put the aligned footprint's
+horizontal error at a few millimetres; joint lag in the swing scenario (0.15 s)
+leaves about 2 cm that the floor cannot see (the yaw part of the lag).
+The drift tests use a 180 s drift session (the scenario's 2 deg of slip then
+happens in 2.4 minutes instead of 8: harder to follow, quicker to run).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+import yaml
+
+from estimator import daemon as dm
+from estimator import graph as g
+from estimator import online
+from estimator import poses
+from estimator.calibration_io import Calibration, read_calibration
+from estimator.config import Config
+from estimator.online import OnlineEstimator, run_online
+from estimator.samples import Samples
+from estimator.session import read_session
+from estimator.simulate import load_truth
+
+DRIFT_DURATION = 180.0
+
+
+@dataclass
+class Loaded:
+    """A simulated session read back, with its truth at the sample stamps."""
+
+    folder: Path
+    config: Config
+    samples: Samples
+    truth_footprint: np.ndarray  # (N, 4, 4)
+    truth_X: np.ndarray  # (N, 4, 4)
+    floor: np.ndarray  # (4,) the true floor
+
+
+def load(folder: Path) -> Loaded:
+    config = Config.from_yaml(folder / "config.yaml")
+    samples = read_session(folder / "session", config)
+    truth = load_truth(folder)
+    idx = np.searchsorted(truth.stamps, samples.stamps)
+    assert np.allclose(truth.stamps[idx], samples.stamps, atol=1e-6)
+    floor = np.asarray(truth.scenario["floor_coef"], dtype=float)
+    return Loaded(folder, config, samples, truth.map_T_footprint[idx], truth.mount_T_device[idx], floor)
+
+
+@pytest.fixture(scope="module")
+def swing(simulated) -> Loaded:
+    return load(simulated("pepper", "swing", 0))
+
+
+@pytest.fixture(scope="module")
+def drift(simulated) -> Loaded:
+    return load(simulated("pepper", "drift", 0, duration=DRIFT_DURATION))
+
+
+def uncorrected(s: Loaded, calibration: Calibration) -> np.ndarray:
+    X = np.asarray(calibration.mount_T_device.matrix())
+    pred, _ = g.predict_footprints(s.samples.map_T_device, X, s.samples.footprint_T_mount)
+    return pred
+
+
+def rotation_error_deg(A: np.ndarray, B: np.ndarray) -> float:
+    return math.degrees(float(poses.angle_between(A, B)))
+
+
+# ------------------------------------------------------------------ acceptance
+
+
+def test_swing_online_footprint_beats_the_uncorrected_one(swing):
+    cal = read_calibration(swing.folder / "calibration_supplied.yaml")
+    stamps, T, cov = run_online(swing.samples, swing.config, cal)
+    err = g.horizontal_errors(T, swing.truth_footprint, swing.floor)
+    err_raw = g.horizontal_errors(uncorrected(swing, cal), swing.truth_footprint, swing.floor)
+    assert np.array_equal(stamps, swing.samples.stamps)
+    assert err.max() < 0.10, f"online max horizontal error {err.max():.3f} m"
+    assert err_raw.max() > 0.30, f"uncorrected max horizontal error {err_raw.max():.3f} m"
+    assert np.all(np.isfinite(cov)) and np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_drift_online_tracks_the_slipping_strap(drift):
+    cal = read_calibration(drift.folder / "truth" / "extrinsic.yaml")  # X at the start
+    est = OnlineEstimator(drift.config, cal, background=False)
+    _, T, _ = run_online(drift.samples, drift.config, cal, estimator=est)
+    err = g.horizontal_errors(T, drift.truth_footprint, drift.floor)
+    rms = float(np.sqrt(np.mean(err**2)))
+    assert rms < 0.02, f"online RMS horizontal error {rms:.4f} m"
+    X_end = est.calibration().mount_T_device
+    assert rotation_error_deg(X_end, drift.truth_X[-1]) < 0.3
+    # It did follow: the strap slipped by more than the tolerance.
+    assert rotation_error_deg(drift.truth_X[0], drift.truth_X[-1]) > 1.0
+    assert est.health()["solver_failures"] == 0 and est.health()["state"] == "ok"
+
+
+# ------------------------------------------------------------------ failures
+
+
+class _Failing(OnlineEstimator):
+    """Once, at keyframe ``at``, adds only a floor factor on the new X: an indeterminate system."""
+
+    at = 20
+
+    def _keyframe_factors(self, key_prev, key, prev, kf, est):
+        if self.keyframes == self.at:
+            graph = gtsam.NonlinearFactorGraph()
+            graph.add(g.floor_contact_factor(key, kf, self.noise))
+            return graph
+        return super()._keyframe_factors(key_prev, key, prev, kf, est)
+
+
+def test_a_gtsam_failure_is_recovered_and_counted(swing):
+    cal = read_calibration(swing.folder / "calibration_supplied.yaml")
+    est = _Failing(swing.config, cal, background=False)
+    _, T, _ = run_online(swing.samples, swing.config, cal, estimator=est)
+    health = est.health()
+    assert health["solver_failures"] == 1
+    assert "Indetermina" in health["last_solver_failure"]
+    assert health["rebuilds"] >= 1 and health["state"] == "ok"
+    assert est.keyframes > 60  # it went on after the failure
+    err = g.horizontal_errors(T, swing.truth_footprint, swing.floor)
+    assert err.max() < 0.10
+
+
+def test_a_non_finite_keyframe_is_rejected_before_gtsam(swing):
+    cal = read_calibration(swing.folder / "calibration_supplied.yaml")
+    est = OnlineEstimator(swing.config, cal, background=False)
+    part = swing.samples.select(np.arange(len(swing.samples)) < 300)
+    run_online(part, swing.config, cal, estimator=est)
+    bad = np.full((4, 4), np.nan)
+    est.on_device_pose(dm.DevicePose(float(part.stamps[-1]) + 1.0, "map", bad))
+    est.solve()
+    h = est.health()
+    assert h["rejected_keyframes"] == 1 and h["solver_failures"] == 0
+    assert np.all(np.isfinite(est.calibration().mount_T_device))
+
+
+# ------------------------------------------------------------------ bounded cost
+
+
+def _repeated(samples: Samples, times: int) -> Samples:
+    """The session played ``times`` times in a row (later copies shifted in time; each a new segment)."""
+    span = samples.duration + 1.0
+    n = len(samples)
+    parts = [np.arange(n)] * times
+
+    def cat(a):
+        return None if a is None else np.concatenate([a[p] for p in parts])
+
+    return Samples(
+        stamps=np.concatenate([samples.stamps + i * span for i in range(times)]),
+        map_T_device=cat(samples.map_T_device),
+        odom_T_mount=cat(samples.odom_T_mount),
+        footprint_T_mount=cat(samples.footprint_T_mount),
+        floor=cat(samples.floor),
+        segment=np.concatenate([samples.segment + 1000 * i for i in range(times)]),
+        joint_names=samples.joint_names,
+        joint_positions=cat(samples.joint_positions),
+        odom_T_footprint=cat(samples.odom_T_footprint),
+        map_frame=samples.map_frame,
+        mount_frame=samples.mount_frame,
+    )
+
+
+def test_per_update_cost_and_graph_size_do_not_grow(drift, monkeypatch):
+    monkeypatch.setattr(online, "COMPACT_EVERY", 300)  # several compactions in the run
+    cal = read_calibration(drift.folder / "truth" / "extrinsic.yaml")
+    long = _repeated(drift.samples, 3)  # 9 minutes, ~1080 keyframes
+    est = OnlineEstimator(drift.config, cal, background=False)
+    sizes = []
+    original = est._add_keyframe
+
+    def add(kf):
+        original(kf)
+        if est._smoother is not None:
+            sizes.append(est._smoother.getFactors().size())
+
+    est._add_keyframe = add  # type: ignore[method-assign]
+    run_online(long, drift.config, cal, estimator=est)
+    times = np.asarray(est.solve_seconds)
+    window = int(drift.config.daemon.lag / drift.config.daemon.keyframe_interval)
+    assert len(times) > 800 and est.health()["solver_failures"] == 0
+    first = times[window + 20: window + 220].mean()  # once the window is full
+    last = times[-200:].mean()
+    assert last / first < 3.0, f"solve time grew: {1e3 * first:.2f} ms -> {1e3 * last:.2f} ms"
+    # The smoother's factor list (iSAM2 leaves an empty slot per removed factor, about four per
+    # keyframe) stays bounded by the compaction instead of growing with the run.
+    assert max(sizes) < 5 * (300 + window) < len(times) * 4
+
+
+# ------------------------------------------------------------------ state, threads, protocol
+
+
+def test_state_round_trips_and_a_restart_resumes_as_accurate(drift):
+    cal = read_calibration(drift.folder / "truth" / "extrinsic.yaml")
+    s = drift.samples
+    half = len(s) * 2 // 3
+    first, second = s.select(np.arange(len(s)) < half), s.select(np.arange(len(s)) >= half)
+    est1 = OnlineEstimator(drift.config, cal, background=False)
+    _, T1, _ = run_online(first, drift.config, cal, estimator=est1)
+    state = yaml.safe_load(yaml.safe_dump(est1.state()))  # what the state file keeps
+    est2 = OnlineEstimator(drift.config, cal, background=False)
+    est2.restore(state)
+    assert np.allclose(est2.calibration().mount_T_device, est1.calibration().mount_T_device, atol=1e-9)
+    _, T2, _ = run_online(second, drift.config, cal, estimator=est2)
+    e1 = g.horizontal_errors(T1, drift.truth_footprint[:half], drift.floor)
+    e2 = g.horizontal_errors(T2, drift.truth_footprint[half:], drift.floor)
+    n5 = int(5 * 30)  # five seconds of poses
+    before, after = e1[-n5:].max(), e2[:n5].max()
+    assert after < max(1.5 * before, 0.005), f"after restart {after:.4f} m, before {before:.4f} m"
+    # Without the state, a restart would start from the un-slipped calibration.
+    fresh = OnlineEstimator(drift.config, cal, background=False)
+    X_fresh = fresh.calibration().mount_T_device
+    assert rotation_error_deg(est2.calibration().mount_T_device, drift.truth_X[half]) < rotation_error_deg(
+        X_fresh, drift.truth_X[half])
+
+
+def test_restore_refuses_a_foreign_state(swing):
+    est = OnlineEstimator(swing.config, None, background=False)
+    with pytest.raises(ValueError, match="format"):
+        est.restore({"mount_T_device": {}})
+    state = est.state()
+    state["covariance"] = [[float("nan")] * 6] * 6
+    with pytest.raises(ValueError, match="covariance"):
+        est.restore(state)
+
+
+def test_a_new_calibration_wins_over_a_state_from_another(swing):
+    cal = read_calibration(swing.folder / "calibration_supplied.yaml")
+    est = OnlineEstimator(swing.config, None, background=False)  # started from the guess
+    run_online(swing.samples.select(np.arange(len(swing.samples)) < 200), swing.config, None, estimator=est)
+    est2 = OnlineEstimator(swing.config, cal, background=False)
+    est2.restore(est.state())
+    assert np.allclose(est2.calibration().mount_T_device, cal.mount_T_device.matrix())
+
+
+def test_background_solver_answers_at_once_and_catches_up(swing):
+    cal = read_calibration(swing.folder / "calibration_supplied.yaml")
+    est = OnlineEstimator(swing.config, cal, background=True)
+    try:
+        assert isinstance(est, dm.Estimator)
+        _, T, _ = run_online(swing.samples, swing.config, cal, estimator=est)
+        for _ in range(200):
+            if est.pending() == 0 and est.keyframes >= 80:
+                break
+            est._wake.set()
+            time.sleep(0.02)
+        assert est.pending() == 0 and est.keyframes >= 80
+        err = g.horizontal_errors(T, swing.truth_footprint, swing.floor)
+        assert err.max() < 0.10
+        cal_now = est.calibration()
+        assert cal_now.mount_frame == swing.samples.mount_frame
+        assert np.all(np.linalg.eigvalsh(cal_now.covariance_ros) > 0)
+    finally:
+        est.close()
+    assert est._thread is None
+
+
+def test_health_and_calibration_outputs(swing):
+    cal = read_calibration(swing.folder / "calibration_supplied.yaml")
+    est = OnlineEstimator(swing.config, cal, background=False)
+    assert est.health()["state"] == "waiting"
+    run_online(swing.samples.select(np.arange(len(swing.samples)) < 300), swing.config, cal, estimator=est)
+    h = est.health()
+    assert h["state"] == "ok" and h["keyframes"] > 15 and h["solve_ms_mean"] > 0
+    assert set(h["residuals"]) >= {"motion_rotation_rms_rad", "floor_tilt_rms_rad"}
+    c = est.calibration()
+    assert c.covariance_ros.shape == (6, 6) and np.allclose(c.covariance_ros, c.covariance_ros.T)
+
+
+def test_run_online_needs_kinematics(swing):
+    from estimator.errors import SessionError
+
+    s = swing.samples
+    bare = Samples(s.stamps, s.map_T_device, s.odom_T_mount)
+    with pytest.raises(SessionError, match="kinematics"):
+        run_online(bare, swing.config, None)
+
+
+# ------------------------------------------------------------------ graph pieces
+
+
+def test_keyframe_selection_is_the_same_online_and_in_batch():
+    rng = np.random.default_rng(0)
+    stamps = np.cumsum(rng.uniform(0.01, 0.06, 500))
+    segment = (stamps > stamps[250]).astype(int)
+    batch = g.select_keyframes(stamps, 0.5, segment)
+    sel = g.KeyframeSelector(0.5)
+    online_idx = [i for i, (t, s) in enumerate(zip(stamps, segment)) if sel.offer(float(t), int(s))]
+    assert batch.tolist() == online_idx
+    assert 0 in online_idx and 251 in online_idx  # the first and each new segment's first
+    assert np.all(np.diff(stamps[batch])[np.diff(segment[batch]) == 0] >= 0.5 - 1e-9)
+
+
+def test_footprint_covariance_follows_the_first_order_model():
+    """Ad(F X) maps X's tangent onto the footprint's (numerical check), then to ROS axes."""
+    rng = np.random.default_rng(1)
+    cfg = Config()
+    noise = g.GraphNoise.from_config(cfg)
+    D = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3))
+    X = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3) * 0.1)
+    F = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * 0.3), np.array([0.0, 0.0, 1.0]))
+
+    def footprint(xi):
+        Xp = X.retract(xi)
+        return D.compose(Xp.inverse()).compose(F.inverse())
+
+    M0 = footprint(np.zeros(6))
+    J = np.zeros((6, 6))
+    for i in range(6):
+        e = np.zeros(6)
+        e[i] = 1e-6
+        J[:, i] = gtsam.Pose3.Logmap(M0.between(footprint(e))) / 1e-6
+    Ad = g.adjoint_batch((F.matrix() @ X.matrix())[None])[0]
+    assert np.allclose(J, -Ad, atol=1e-5)
+    # Only X's covariance (device and kinematics noise set to ~0): ROS covariance = J Ad S Ad^T J^T.
+    quiet = g.GraphNoise(np.full(6, 1e-12), np.full(6, 1e-12), noise.floor, 0.0, 0.0, 3.0)
+    S = np.diag(rng.uniform(1e-6, 1e-4, 6))
+    got = g.footprint_covariances(M0.matrix()[None], X.matrix(), F.matrix()[None], S, quiet)[0]
+    from estimator.messages import covariance_to_ros
+
+    want = covariance_to_ros(M0.rotation().matrix(), Ad @ S @ Ad.T)
+    assert np.allclose(got, want, rtol=1e-9, atol=1e-18)
+    # The floor contact conditions height and tilt down to the floor noise.
+    n = np.array([0.0, 0.0, 1.0])
+    cond = g.footprint_covariances(M0.matrix()[None], X.matrix(), F.matrix()[None], S, quiet,
+                                   np.array([*n, 0.0]))[0]
+    assert cond[2, 2] <= noise.floor[0] ** 2 + 1e-15
+    assert cond[3, 3] <= noise.floor[1] ** 2 + 1e-15 and cond[4, 4] <= noise.floor[2] ** 2 + 1e-15
+    assert np.all(np.linalg.eigvalsh(cond) > -1e-15)
+
+
+def test_prior_is_broad_where_the_calibration_is_undetermined():
+    X = gtsam.Pose3(gtsam.Rot3.Expmap(np.array([0.1, -0.2, 0.3])), np.array([0.1, 0.0, 0.1]))
+    cov = np.diag([1e-6, 1e-6, 1e6, 1e-8, 1e-8, 1e-8])  # tz undetermined (calibrate writes 1e6)
+    obs = {"tx": "motion", "ty": "motion", "tz": "unobservable", "rx": "motion", "ry": "motion", "rz": "motion"}
+    P = g.prior_covariance(Calibration("m", X, cov, obs))
+    from estimator.calibration_io import covariance_in_mount_axes
+
+    mount = covariance_in_mount_axes(X, P)
+    assert mount[2, 2] == pytest.approx(g.BROAD_TRANSLATION**2)
+    assert mount[0, 0] == pytest.approx(1e-6) and mount[5, 5] == pytest.approx(1e-8)
+    assert np.all(np.linalg.eigvalsh(P) > 0)
+
+
+def test_drift_factor_sigmas_follow_the_random_walk_rate():
+    cfg = Config()
+    noise = g.GraphNoise.from_config(cfg)
+    f = g.drift_factor(g.x_key(0), g.x_key(1), 4.0, noise)
+    sig = f.noiseModel().sigmas()
+    assert sig[:3] == pytest.approx([cfg.drift.rotation_rate * 2.0] * 3)
+    assert sig[3:] == pytest.approx([cfg.drift.translation_rate * 2.0] * 3)
+
+
+def test_odometry_is_interpolated_at_the_device_stamp(swing):
+    est = OnlineEstimator(swing.config, None, background=False)
+    assert np.array_equal(est.odom_at(1.0), np.eye(4))
+    T1 = np.eye(4)
+    T1[:3, 3] = [1.0, 0.0, 0.0]
+    T1[:3, :3] = gtsam.Rot3.Rz(0.4).matrix()
+    est.on_odom(dm.OdomSample(10.0, "odom", "base_footprint", np.eye(4)))
+    est.on_odom(dm.OdomSample(11.0, "odom", "base_footprint", T1))
+    mid = est.odom_at(10.25)
+    assert mid[:3, 3] == pytest.approx([0.25, 0.0, 0.0])
+    assert math.degrees(float(poses.angle_between(np.eye(4), mid))) == pytest.approx(math.degrees(0.1))
+    assert np.array_equal(est.odom_at(12.0), T1) and np.array_equal(est.odom_at(9.0), np.eye(4))
