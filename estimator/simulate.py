@@ -24,8 +24,8 @@ turning about up, and the one turning about a horizontal axis):
     rover          at five corners of a pentagon the base turns twice (net 72 deg) and
                    drives 0.7 m twice (0.3 m/s, 0.5 rad/s); head fixed; /odom and /floor (~79 s)
     rover-nofloor  the same without /floor (and none in the config)
-    swing          standing still, the head swings +-1 rad yaw at 0.5 Hz and +-0.4 rad pitch
-                   at 0.8 Hz; joint states lag 0.15 s; calibration_supplied.yaml (40 s)
+    swing          standing still, the head swings +-1 rad yaw at 0.5 Hz and +-0.5 rad pitch
+                   at 1 Hz; joint states lag 0.15 s; calibration_supplied.yaml (40 s)
     drift          head sweeps, base turns and drives, both at once now and then, while X
                    drifts smoothly by about 2 deg and a few mm: X(t) = X0 * drift(t) (600 s)
     faults         bidir plus every kind of bad input, each in truth/scenario.yaml's faults
@@ -367,7 +367,7 @@ def _build_timeline(scenario: str, duration: float | None, yaw: str | None, pitc
     elif scenario == "swing":
         # Standing still, the head swings hard in yaw and pitch.
         total = duration if duration is not None else DEFAULT_DURATION["swing"]
-        waves = {need(yaw, "yaw"): (1.0, 0.5), need(pitch, "pitch"): (0.4, 0.8)}
+        waves = {need(yaw, "yaw"): (1.0, 0.5), need(pitch, "pitch"): (0.5, 1.0)}
         tl.still(2.0)
         tl.swing(total - 4.0, waves, ramp=min(2.0, (total - 4.0) / 4))
         tl.still(total - tl.t)

@@ -200,7 +200,7 @@ def test_swing_is_hard_and_lags_by_default(simulated, bag_messages):
     assert load_truth(out).scenario["joint_lag"] == 0.15
     yaw = np.array([dict(zip(m.name, m.position))["HeadYaw"] for _, m in by_topic["/joint_states"]])
     pitch = np.array([dict(zip(m.name, m.position))["HeadPitch"] for _, m in by_topic["/joint_states"]])
-    assert 0.9 < np.abs(yaw).max() < 1.05 and 0.35 < np.abs(pitch).max() < 0.45
+    assert 0.9 < np.abs(yaw).max() < 1.05 and 0.45 < np.abs(pitch).max() < 0.55
 
 
 def test_general_urdf_with_its_own_frames(simulated, bag_messages, tiny_robot_config):
