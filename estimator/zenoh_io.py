@@ -1,0 +1,321 @@
+"""Zenoh at slamcal's edge: sessions, the contract's keys, encodings, latched values.
+
+Keys (CONTRACT.md, "Zenoh keys") live under a prefix, ``slamcal`` by default:
+
+=========================  =====  ==============================================
+key                        dir    type
+=========================  =====  ==============================================
+``<prefix>/device/pose``   in     geometry_msgs/msg/PoseStamped
+``<prefix>/joint_states``  in     sensor_msgs/msg/JointState
+``<prefix>/odom``          in     nav_msgs/msg/Odometry
+``<prefix>/floor``         in     shape_msgs/msg/Plane
+``<prefix>/footprint/pose`` out   geometry_msgs/msg/PoseWithCovarianceStamped
+``<prefix>/calibration``   out    geometry_msgs/msg/PoseWithCovarianceStamped
+``<prefix>/status``        out    JSON (application/json)
+=========================  =====  ==============================================
+
+Payloads are CDR bytes with the encoding ``application/cdr;<ros type>``.
+Session files name the same streams by topic: the config's ``topics`` map to
+the input keys (``topics.device_pose`` -> ``<prefix>/device/pose``, ...), the
+outputs are ``/footprint/pose``, ``/calibration`` and ``/status``, and any
+other topic ``/a/b`` is the key ``<prefix>/a/b``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import zenoh
+import zenoh.ext
+
+from estimator import messages as msgs
+from estimator.config import TopicsConfig, ZenohConfig
+from estimator.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+# Keys relative to the prefix.
+DEVICE_POSE = "device/pose"
+JOINT_STATES = "joint_states"
+ODOM = "odom"
+FLOOR = "floor"
+FOOTPRINT_POSE = "footprint/pose"
+CALIBRATION = "calibration"
+STATUS = "status"
+MOUNT_POSE = "mount/pose"  # not a daemon input; replay/record carry it like any other stream
+
+INPUT_KEYS = (DEVICE_POSE, JOINT_STATES, ODOM, FLOOR)
+OUTPUT_KEYS = (FOOTPRINT_POSE, CALIBRATION, STATUS)
+
+#: The ROS type of each contract key (``None``: JSON, not CDR).
+KEY_TYPES: dict[str, str | None] = {
+    DEVICE_POSE: msgs.POSE_STAMPED,
+    JOINT_STATES: msgs.JOINT_STATE,
+    ODOM: msgs.ODOMETRY,
+    FLOOR: msgs.PLANE,
+    MOUNT_POSE: msgs.POSE_STAMPED,
+    FOOTPRINT_POSE: msgs.POSE_WITH_COVARIANCE,
+    CALIBRATION: msgs.POSE_WITH_COVARIANCE,
+    STATUS: None,
+}
+
+# TopicsConfig field -> key relative to the prefix.
+_TOPIC_FIELDS = {
+    "device_pose": DEVICE_POSE,
+    "joint_states": JOINT_STATES,
+    "odom": ODOM,
+    "floor": FLOOR,
+    "mount_pose": MOUNT_POSE,
+}
+
+CDR = "application/cdr"
+JSON_ENCODING = zenoh.Encoding.APPLICATION_JSON
+
+_log_initialised = False
+
+
+def check_prefix(prefix: str, what: str = "daemon.prefix") -> str:
+    """The prefix, checked to be a plain Zenoh key (no wildcards).
+
+    Raises:
+        ConfigError: empty, a leading/trailing '/', an empty chunk, a wildcard
+            or a character Zenoh reserves.
+    """
+    if not isinstance(prefix, str) or not prefix:
+        raise ConfigError(f"{what}: the Zenoh key prefix must not be empty")
+    problem = None
+    if prefix.startswith("/") or prefix.endswith("/"):
+        problem = "no leading or trailing '/' allowed"
+    elif "//" in prefix:
+        problem = "empty chunk ('//')"
+    elif any(c in prefix for c in "*$#?"):
+        problem = "wildcards and the characters * $ # ? are not allowed"
+    elif any(chunk.startswith("@") for chunk in prefix.split("/")):
+        problem = "a chunk may not start with '@' (Zenoh reserves it)"
+    elif any(c.isspace() for c in prefix):
+        problem = "white space is not allowed"
+    if problem is None:
+        try:
+            zenoh.KeyExpr(prefix)
+        except zenoh.ZError as exc:
+            problem = " ".join(str(exc).split())[:120]
+    if problem:
+        raise ConfigError(f"{what}: {prefix!r} is not a valid Zenoh key prefix: {problem}")
+    return prefix
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The contract's keys under one prefix."""
+
+    prefix: str = "slamcal"
+
+    def __post_init__(self) -> None:
+        check_prefix(self.prefix, "prefix")
+
+    def key(self, relative: str) -> str:
+        """``<prefix>/<relative>``."""
+        return f"{self.prefix}/{relative.strip('/')}"
+
+    def relative(self, key: str) -> str | None:
+        """The key relative to the prefix, or None when it is not under it."""
+        head = self.prefix + "/"
+        return key[len(head):] if key.startswith(head) else None
+
+    @property
+    def all(self) -> str:
+        """``<prefix>/**``: everything under the prefix."""
+        return f"{self.prefix}/**"
+
+    @property
+    def device_pose(self) -> str:
+        return self.key(DEVICE_POSE)
+
+    @property
+    def joint_states(self) -> str:
+        return self.key(JOINT_STATES)
+
+    @property
+    def odom(self) -> str:
+        return self.key(ODOM)
+
+    @property
+    def floor(self) -> str:
+        return self.key(FLOOR)
+
+    @property
+    def footprint_pose(self) -> str:
+        return self.key(FOOTPRINT_POSE)
+
+    @property
+    def calibration(self) -> str:
+        return self.key(CALIBRATION)
+
+    @property
+    def status(self) -> str:
+        return self.key(STATUS)
+
+
+def topic_to_relative(topic: str, topics: TopicsConfig | None = None) -> str:
+    """The key (relative to the prefix) that carries a session topic.
+
+    The config's ``topics`` name the inputs; any other topic ``/a/b`` is ``a/b``.
+    """
+    topics = topics or TopicsConfig()
+    for name, relative in _TOPIC_FIELDS.items():
+        if topic == getattr(topics, name):
+            return relative
+    relative = topic.strip("/")
+    if not relative:
+        raise ConfigError(f"topic {topic!r}: no Zenoh key for an empty topic name")
+    return relative
+
+
+def relative_to_topic(relative: str, topics: TopicsConfig | None = None) -> str:
+    """The session topic of a key relative to the prefix (inverse of ``topic_to_relative``)."""
+    topics = topics or TopicsConfig()
+    for name, rel in _TOPIC_FIELDS.items():
+        if relative == rel:
+            return getattr(topics, name)
+    return "/" + relative.strip("/")
+
+
+def cdr_encoding(typename: str) -> zenoh.Encoding:
+    """``application/cdr;<ros type>``."""
+    return zenoh.Encoding.APPLICATION_CDR.with_schema(typename)
+
+
+def type_from_encoding(encoding: zenoh.Encoding | str) -> str | None:
+    """The ROS type named by ``application/cdr;<type>``, else None."""
+    text = str(encoding)
+    head, sep, schema = text.partition(";")
+    if head.strip() == CDR and sep and schema.strip():
+        return schema.strip()
+    return None
+
+
+def is_cdr(encoding: zenoh.Encoding | str) -> bool:
+    """True for ``application/cdr`` with or without a schema."""
+    return str(encoding).partition(";")[0].strip() == CDR
+
+
+def zenoh_config(
+    config: ZenohConfig | None = None,
+    connect: Iterable[str] = (),
+    listen: Iterable[str] = (),
+) -> zenoh.Config:
+    """A zenoh.Config from the config's ``zenoh`` section plus CLI endpoints.
+
+    Timestamping is on: the late-joiner publishers need it.
+    """
+    config = config or ZenohConfig()
+    if config.mode not in ("peer", "client"):
+        raise ConfigError(f"zenoh.mode: expected 'peer' or 'client', got {config.mode!r}")
+    connect_eps = list(dict.fromkeys([*config.connect, *connect]))
+    listen_eps = list(dict.fromkeys([*config.listen, *listen]))
+    for ep in [*connect_eps, *listen_eps]:
+        if not isinstance(ep, str) or "/" not in ep:
+            raise ConfigError(f"zenoh endpoint {ep!r}: expected <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
+    conf = zenoh.Config()
+    try:
+        conf.insert_json5("mode", json.dumps(config.mode))
+        conf.insert_json5("connect/endpoints", json.dumps(connect_eps))
+        conf.insert_json5("listen/endpoints", json.dumps(listen_eps))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(config.multicast_scouting)))
+        conf.insert_json5("timestamping/enabled", "true")
+    except zenoh.ZError as exc:
+        raise ConfigError(f"zenoh config: {' '.join(str(exc).split())[:200]}") from None
+    return conf
+
+
+def open_session(
+    config: ZenohConfig | None = None,
+    connect: Iterable[str] = (),
+    listen: Iterable[str] = (),
+) -> zenoh.Session:
+    """Open a Zenoh session (a peer by default) with the given endpoints.
+
+    Raises:
+        ConfigError: a malformed endpoint, a port already taken, an unknown mode.
+    """
+    global _log_initialised
+    if not _log_initialised:
+        # Zenoh's own (Rust) log goes to stderr only when RUST_LOG asks for it.
+        try:
+            zenoh.try_init_log_from_env()
+        except Exception:  # noqa: BLE001 - logging setup is best effort
+            pass
+        _log_initialised = True
+    conf = zenoh_config(config, connect, listen)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        eps = ", ".join([*(config.connect if config else ()), *connect, *(config.listen if config else ()), *listen])
+        raise ConfigError(f"cannot open a Zenoh session ({eps or 'no endpoints'}): {' '.join(str(exc).split())[:200]}") from None
+
+
+def close_quietly(*entities: object) -> None:
+    """Undeclare subscribers/publishers/queryables and close sessions; never raises."""
+    for entity in entities:
+        if entity is None:
+            continue
+        try:
+            if isinstance(entity, zenoh.Session):
+                entity.close()
+            else:
+                entity.undeclare()  # type: ignore[attr-defined]
+        except Exception as exc:  # noqa: BLE001 - shutdown must go on
+            log.debug("closing %r: %s", entity, exc)
+
+
+class LatchedPublisher:
+    """A publisher whose last value late joiners get too.
+
+    Two ways in: a ``zenoh.ext`` advanced subscriber with history gets it from
+    the advanced publisher's cache; anyone else can ``session.get(key)``, which
+    a queryable on the key answers with the last value.
+
+    Args:
+        session: an open session (with timestamping on, as ``open_session`` sets).
+        key: the full key.
+        encoding: the payloads' encoding.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, encoding: zenoh.Encoding) -> None:
+        self.key = key
+        self.encoding = encoding
+        self._lock = threading.Lock()
+        self._last: bytes | None = None
+        self._publisher = zenoh.ext.declare_advanced_publisher(
+            session, key, encoding=encoding, cache=zenoh.ext.CacheConfig(1), publisher_detection=True
+        )
+        self._queryable = session.declare_queryable(key, self._on_query, complete=True)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        with self._lock:
+            last = self._last
+        if last is not None:
+            try:
+                query.reply(self.key, last, encoding=self.encoding)
+            except zenoh.ZError as exc:
+                log.debug("reply on %s: %s", self.key, exc)
+
+    def put(self, payload: bytes) -> None:
+        """Publish a value and keep it for late joiners."""
+        with self._lock:
+            self._last = bytes(payload)
+        self._publisher.put(payload)
+
+    @property
+    def last(self) -> bytes | None:
+        """The last value published, if any."""
+        with self._lock:
+            return self._last
+
+    def undeclare(self) -> None:
+        """Stop publishing and answering queries."""
+        close_quietly(self._queryable, self._publisher)
