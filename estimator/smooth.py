@@ -46,6 +46,7 @@ from estimator.calibration_io import Calibration, covariance_in_mount_axes, read
 from estimator.config import Config
 from estimator.errors import ConfigError, SessionError
 from estimator.kinematics import RobotModel
+from estimator.progress import ProgressBar, ProgressFn
 from estimator.samples import Samples
 from estimator.session import read_session
 from estimator.trajectories import write_tum
@@ -138,7 +139,8 @@ def _keyframes(samples: Samples, floor: np.ndarray | None, interval: float) -> t
 
 
 def solve_keyframes(
-    keyframes: list[g.Keyframe], calibration: Calibration, noise: g.GraphNoise
+    keyframes: list[g.Keyframe], calibration: Calibration, noise: g.GraphNoise,
+    progress: ProgressFn | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """The batch solve: X at every keyframe and its marginal covariance.
 
@@ -163,8 +165,11 @@ def solve_keyframes(
         values.insert(key, X0)
         prev = kf
         kept += 1
-        if K * 15 >= PROGRESS_POSES and (k + 1) % step == 0:
-            log.info("smooth: graph %d%% (%d of %d keyframes)", 100 * (k + 1) // K, k + 1, K)
+        if (k + 1) % step == 0:
+            if progress is not None:
+                progress("graph", (k + 1) / K)
+            if K * 15 >= PROGRESS_POSES:
+                log.info("smooth: graph %d%% (%d of %d keyframes)", 100 * (k + 1) // K, k + 1, K)
     t_build = time.perf_counter() - t0
     if K * 15 >= PROGRESS_POSES:
         log.info("smooth: solving %d keyframes (%d factors)", K, graph.size())
@@ -250,7 +255,8 @@ def _marginals(graph: gtsam.NonlinearFactorGraph, result: gtsam.Values, K: int) 
 
 
 def smooth(
-    samples: Samples, config: Config, calibration: Calibration | None, adjust: bool = True
+    samples: Samples, config: Config, calibration: Calibration | None, adjust: bool = True,
+    progress: ProgressFn | None = None,
 ) -> SmoothResult:
     """Smooth a whole session: the corrected footprint at every device pose.
 
@@ -259,6 +265,7 @@ def smooth(
         config: the slamcal config (noise, drift, daemon.keyframe_interval).
         calibration: X's prior (calib.yaml); None: the config's guess, broad.
         adjust: False gives the uncorrected footprint from the calibration's X alone.
+        progress: called with (stage, fraction done) as the work goes.
 
     Raises:
         SessionError: the samples have no kinematics, or the solve fails.
@@ -283,7 +290,7 @@ def smooth(
     else:
         floor = smooth_floor(samples.stamps, samples.floor)
         _, kfs = _keyframes(samples, floor, config.daemon.keyframe_interval)
-        key_X, key_cov, solve_info = solve_keyframes(kfs, calibration, noise)
+        key_X, key_cov, solve_info = solve_keyframes(kfs, calibration, noise, progress)
         key_stamps = np.array([kf.stamp for kf in kfs])
         info.update(solve_info)
     out = np.empty((N, 4, 4))
@@ -303,6 +310,8 @@ def smooth(
         out[sl] = T
         covs[sl] = g.footprint_covariances(T, X, F, C, noise, fl if adjust else None, rates[sl])
         X_all[sl] = X
+        if progress is not None:
+            progress("footprints", hi / N)
         if N >= PROGRESS_POSES:
             log.info("smooth: footprints %d%% (%d of %d poses)", 100 * hi // N, hi, N)
     info["per_frame_s"] = time.perf_counter() - t1
@@ -374,7 +383,8 @@ def main(args: argparse.Namespace) -> int:
                               f"config's robot.mount_frame '{config.robot.mount_frame}'")
     robot = RobotModel(config.robot)
     samples = read_session(args.session, config, robot)
-    result = smooth(samples, config, calibration, adjust=not args.no_adjust)
+    bar = None if getattr(args, "quiet", False) or len(samples) < PROGRESS_POSES else ProgressBar()
+    result = smooth(samples, config, calibration, adjust=not args.no_adjust, progress=bar)
     write_tum_trajectory(result, args.out)
     print(f"{args.out}: {len(result.stamps)} footprints ({'corrected' if result.adjusted else 'uncorrected'}), "
           f"{samples.duration:.1f} s of session in {result.info['total_s']:.2f} s")

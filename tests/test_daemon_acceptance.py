@@ -1,0 +1,178 @@
+"""Issue 4's acceptance, end to end: simulated sessions replayed over real Zenoh into the daemon.
+
+The daemon runs the online estimator (fixed-lag iSAM2) in-process, listening
+on a free loopback port; the sessions are replayed faster than real time by
+``zenoh_tools.replay``; the footprints are collected by a subscriber peer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+import yaml
+
+from estimator import daemon as dm
+from estimator import graph as g
+from estimator import messages as msgs
+from estimator import poses
+from estimator import zenoh_io as zio
+from estimator import zenoh_tools as zt
+from estimator.calibration_io import read_calibration
+from estimator.config import Config
+from estimator.kinematics import RobotModel
+from estimator.session import read_session
+from estimator.simulate import load_truth
+from tests.test_daemon import NO_SCOUTING, Client, free_port, running_daemon
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _replay_into_daemon(folder: Path, config: Config, calibration_path: Path, tmp_path: Path, rate: float):
+    """Replay DIR/session into an online daemon; (stamps, map_T_footprint) of every answer, and the last status."""
+    calibration = read_calibration(calibration_path)
+    estimator = dm.make_estimator("online", config, calibration)
+    with running_daemon(config, tmp_path, estimator=estimator) as (endpoint, keys, _):
+        client = Client(endpoint, keys)
+        try:
+            result = zt.replay(folder / "session", keys, rate, client.session, wait_subscribers=5.0)
+            answers = [client.footprint(timeout=10.0)[1] for _ in range(result.counts["device/pose"])]
+            status = client.status_where(lambda s: s["outputs"].get("footprint/pose", 0) >= len(answers))
+        finally:
+            client.close()
+    stamps = np.array([msgs.seconds_of(a.header.stamp) for a in answers])
+    values = [msgs.pose_from_msg(a) for a in answers]
+    T = poses.from_tq(np.array([v.translation for v in values]), np.array([v.quat_xyzw for v in values]))
+    return stamps, T, status
+
+
+def _horizontal(folder: Path, stamps: np.ndarray, T: np.ndarray) -> np.ndarray:
+    truth = load_truth(folder)
+    idx = np.searchsorted(truth.stamps, stamps)
+    assert np.allclose(truth.stamps[idx], stamps, atol=1e-6)
+    return g.horizontal_errors(T, truth.map_T_footprint[idx], np.asarray(truth.scenario["floor_coef"]))
+
+
+def _config(folder: Path) -> Config:
+    config = Config.from_yaml(folder / "config.yaml")
+    return dataclasses.replace(config, zenoh=NO_SCOUTING)
+
+
+def test_swing_through_the_daemon_with_a_wrong_calibration(simulated, tmp_path: Path) -> None:
+    folder = simulated("pepper", "swing", 0)
+    config = _config(folder)
+    stamps, T, status = _replay_into_daemon(folder, config, folder / "calibration_supplied.yaml", tmp_path, rate=4.0)
+    error = _horizontal(folder, stamps, T)
+    # The uncorrected footprint on the same session, from the same wrong calibration.
+    samples = read_session(folder / "session", config, RobotModel(config.robot))
+    X = read_calibration(folder / "calibration_supplied.yaml").mount_T_device.matrix()
+    uncorrected = samples.map_T_device @ poses.inverse(X)[None] @ poses.inverse(samples.footprint_T_mount)
+    raw = _horizontal(folder, samples.stamps, uncorrected)
+    assert len(stamps) == len(load_truth(folder).stamps)
+    assert raw.max() > 0.30, raw.max()
+    assert error.max() < 0.10, error.max()
+    assert status["solver_failures"] == 0
+
+
+@pytest.mark.slow
+def test_drift_through_the_daemon_tracks_the_strap(simulated, tmp_path: Path) -> None:
+    folder = simulated("pepper", "drift", 0)  # ten minutes
+    config = _config(folder)
+    stamps, T, status = _replay_into_daemon(folder, config, folder / "truth" / "extrinsic.yaml", tmp_path, rate=10.0)
+    error = _horizontal(folder, stamps, T)
+    assert math.sqrt(np.mean(error**2)) < 0.02
+    # The published calibration at the end against the true, drifted X.
+    truth = load_truth(folder)
+    X_end = np.eye(4)
+    X_end[:3, 3] = status["calibration"]["translation"]
+    q = status["calibration"]["rotation_xyzw"]
+    X_end[:3, :3] = gtsam.Rot3.Quaternion(q[3], q[0], q[1], q[2]).matrix()
+    angle = poses.angle_between(X_end, truth.mount_T_device[-1])
+    drifted = poses.angle_between(truth.mount_T_device[0], truth.mount_T_device[-1])
+    assert drifted > math.radians(1.0)  # the strap really slipped
+    assert angle < math.radians(0.3), math.degrees(angle)
+
+
+def _start_run(config_path: Path, calibration: Path, port: int, state_file: Path, cwd: Path) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.Popen(
+        [sys.executable, "-m", "estimator.cli", "run", "--config", str(config_path), "--calibration", str(calibration),
+         "--listen", f"tcp/127.0.0.1:{port}", "--state-file", str(state_file)],
+        cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _connect(proc: subprocess.Popen, port: int, keys: zio.Keys) -> Client:
+    deadline = time.monotonic() + 30
+    while True:
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "the daemon never came up"
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return Client(f"tcp/127.0.0.1:{port}", keys)
+        time.sleep(0.05)
+
+
+def _split_session(folder: Path, t_split: float, out: Path) -> tuple[Path, Path]:
+    """The session cut in two at t_split (log time), as two bags."""
+    from rosbags.highlevel import AnyReader
+
+    from estimator.bagio import SessionWriter
+
+    parts = (out / "first", out / "second")
+    with AnyReader([folder / "session"], default_typestore=msgs.TYPESTORE) as reader, \
+            SessionWriter(parts[0]) as w1, SessionWriter(parts[1]) as w2:
+        for conn, t_ns, raw in reader.messages():
+            (w1 if t_ns * 1e-9 < t_split else w2).write_raw(conn.topic, conn.msgtype, t_ns * 1e-9, raw)
+    return parts
+
+
+def test_sigterm_and_restart_resume_as_accurate(simulated, tmp_path: Path) -> None:
+    folder = simulated("pepper", "drift", 1, duration=120.0)
+    config = _config(folder)
+    config_path = tmp_path / "config.yaml"
+    data = yaml.safe_load((folder / "config.yaml").read_text())
+    data["robot"]["urdf"] = str(folder / "robot.urdf")
+    data["zenoh"] = {"multicast_scouting": False}
+    config_path.write_text(yaml.safe_dump(data))
+    truth = load_truth(folder)
+    first, second = _split_session(folder, float(truth.stamps[0] + 60.0), tmp_path)
+    state_file = tmp_path / "state.yaml"
+    keys = zio.Keys(config.daemon.prefix)
+    errors = []
+    for part in (first, second):
+        port = free_port()
+        proc = _start_run(config_path, folder / "truth" / "extrinsic.yaml", port, state_file, tmp_path)
+        try:
+            client = _connect(proc, port, keys)
+            try:
+                result = zt.replay(part, keys, 20.0, client.session, wait_subscribers=5.0)
+                answers = [client.footprint(timeout=10.0)[1] for _ in range(result.counts["device/pose"])]
+            finally:
+                client.close()
+            proc.send_signal(signal.SIGTERM)
+            _, stderr = proc.communicate(timeout=20)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+        assert proc.returncode == 0, stderr
+        stamps = np.array([msgs.seconds_of(a.header.stamp) for a in answers])
+        values = [msgs.pose_from_msg(a) for a in answers]
+        T = poses.from_tq(np.array([v.translation for v in values]), np.array([v.quat_xyzw for v in values]))
+        errors.append(_horizontal(folder, stamps, T))
+    assert yaml.safe_load(state_file.read_text())["state"]
+    # The first 10 s after the restart are as accurate as the last 10 s before the kill
+    # (both well inside the drift session's 2 cm; "as accurate": within 1.5x or 5 mm).
+    before = math.sqrt(np.mean(errors[0][-300:] ** 2))
+    after = math.sqrt(np.mean(errors[1][:300] ** 2))
+    assert after < max(1.5 * before, before + 0.005), (before, after)
