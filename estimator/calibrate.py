@@ -111,6 +111,8 @@ class CalibrationResult:
     closed_form: gtsam.Pose3
     residuals: dict[str, float] = field(default_factory=dict)
     seconds: float = 0.0
+    timing: object | None = None  # estimator.timesync.Timing the samples were aligned with
+    samples: Samples | None = None  # set by calibrate_session: the aligned samples
 
     @property
     def undetermined(self) -> list[str]:
@@ -559,7 +561,9 @@ def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, s
         infl_dev[k] -= JW @ eye6
         infl_rob[k] += JW @ Ad_Xinv
     H_floor = np.zeros((dim, dim))
-    floor_term = np.zeros((dim, dim))
+    # The floor's own error (the plane as the device maps it) is shared by every
+    # sample that uses the same plane message: accumulate per plane, then square.
+    floor_groups: dict[bytes, np.ndarray] = {}
     heights = []
     Wf = np.diag(1.0 / floor_sigmas**2)
     for k in floor_idx:
@@ -576,14 +580,17 @@ def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, s
         chi2 += w * m2
         expected += w * 3.0
         heights.append(r[0])
-        floor_term += JW @ np.diag(floor_sigmas**2) @ JW.T  # the floor's own error
+        group = plane.tobytes()
+        floor_groups[group] = floor_groups.get(group, 0.0) + JW
         infl_dev[k] -= JW @ Hl[0]  # D Exp(eta) X^-1 = D (X Exp(-eta))^-1
     H_prior = np.zeros((dim, dim))
     if config.extrinsic_guess is not None:
         H_prior[:6, :6] = np.diag(1.0 / PRIOR_SIGMAS**2)
     H_total = H_motion + H_floor + H_prior + np.eye(dim) / REGULARISER_SIGMA**2
     meat = (np.einsum("nij,jk,nlk->il", infl_dev, S_dev, infl_dev)
-            + np.einsum("nij,jk,nlk->il", infl_rob, S_rob, infl_rob) + floor_term + H_prior)
+            + np.einsum("nij,jk,nlk->il", infl_rob, S_rob, infl_rob) + H_prior)
+    for G in floor_groups.values():
+        meat += G @ np.diag(floor_sigmas**2) @ G.T
     H_inv = np.linalg.inv(H_total)
     covariance = (H_inv @ meat @ H_inv)[:6, :6]
     return _Terms(
@@ -623,8 +630,40 @@ def observability(X: gtsam.Pose3, terms: _Terms) -> dict[str, str]:
     return result
 
 
-def calibrate(samples: Samples, config: Config) -> CalibrationResult:
+def calibrate_session(path: str | Path, config: Config, robot: object | None = None) -> CalibrationResult:
+    """Read a session, find its clock offset and joint latency, align it with them, and calibrate.
+
+    The timing search (``estimator.timesync.estimate_timing``) always runs
+    when ``config.time.estimate`` is on; when the motion cannot tell, the
+    configured values (default 0: synchronised) stay, and calib.yaml says so
+    (``time_sync``). ``time_offset`` (device minus robot clock [s]),
+    ``joint_latency`` [s] and their std go into calib.yaml.
+
+    Raises:
+        SessionError: unreadable session, or no device pose inside the robot streams at the found timing.
+        CalibrationError: too few informative motions.
+    """
+    from estimator.session import align, read_streams
+    from estimator.timesync import estimate_timing
+
+    start = time.perf_counter()
+    streams = read_streams(path, config, robot)
+    timing = estimate_timing(streams, config)
+    log.info("%s (%.2f s)", timing.summary(), time.perf_counter() - start)
+    samples = align(streams, config, timing.time_offset, timing.joint_latency)
+    result = calibrate(samples, config, timing)
+    result.samples = samples
+    return result
+
+
+def calibrate(samples: Samples, config: Config, timing: object | None = None) -> CalibrationResult:
     """Estimate X = mount_T_device from a session's motions (and floor).
+
+    Args:
+        samples: aligned samples (``estimator.session.read_session`` / ``align``).
+        config: the slamcal config.
+        timing: the ``estimator.timesync.Timing`` the samples were aligned with
+            (its keys go into calib.yaml: ``time_offset``, ``joint_latency``, ...).
 
     Raises:
         CalibrationError: too few informative motions to start.
@@ -682,10 +721,12 @@ def calibrate(samples: Samples, config: Config) -> CalibrationResult:
     }
     if scales is not None:
         extra["odometry"] = {"distance_scale": scales[0], "turn_scale": scales[1]}
+    if timing is not None:
+        extra.update(timing.as_extra())
     calibration = Calibration(samples.mount_frame, X, cov, obs, extra)
     elapsed = time.perf_counter() - start
     log.info("calibrated in %.2f s from %d pairs; observability %s", elapsed, len(pairs), obs)
-    return CalibrationResult(calibration, pairs, X0, residuals, elapsed)
+    return CalibrationResult(calibration, pairs, X0, residuals, elapsed, timing)
 
 
 def undetermined_message(calibration: Calibration) -> str:
@@ -704,15 +745,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     """`slamcal calibrate SESSION --config C --out calib.yaml`."""
     from estimator.kinematics import RobotModel
-    from estimator.session import read_session
 
     config = Config.from_yaml(args.config)
     robot = RobotModel(config.robot) if config.robot.urdf is not None else None
-    samples = read_session(args.session, config, robot)
-    if samples.report.counts:
+    result = calibrate_session(args.session, config, robot)
+    samples = result.samples
+    if samples is not None and samples.report.counts:
         print(samples.report.summary())
-    result = calibrate(samples, config)
     write_calibration(result.calibration, args.out)
+    if result.timing is not None:
+        print(result.timing.summary())
+        note = result.timing.details.get("reason") or result.timing.details.get("latency_note")
+        if note:
+            print(f"  ({note})")
     cal = result.calibration
     X = cal.mount_T_device
     print(f"motion pairs: " + ", ".join(f"{k} {v['count']}" for k, v in result.pairs.summary().items()))
