@@ -99,8 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     out = args.out or Path(tempfile.mkdtemp(prefix="slamcal-bench-"))
     cases = [("pepper", "bidir"), ("rover", "bidir"), ("pepper", "rover"), ("rover", "rover")]
-    ratios: dict[str, list[tuple[float, float]]] = {}
-    times: dict[str, list[float]] = {}
+    ratios: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    times: dict[tuple[str, str], list[float]] = {}
     table: dict[str, list[tuple[gtsam.Pose3, gtsam.Pose3]]] = {"bi-directional rotation": [], "horizontal movement": []}
     print(f"{'session':<22} {'method':<11} {'t err [mm]':>11} {'r err [mrad]':>13} {'t ratio':>8} {'r ratio':>8} {'time [s]':>9}")
     for robot, scenario in cases:
@@ -120,20 +120,22 @@ def main(argv: list[str] | None = None) -> int:
             if robot == "pepper":
                 table["bi-directional rotation" if scenario == "bidir" else "horizontal movement"].append((ours, X_true))
             for name, (X, seconds) in results.items():
-                times.setdefault(name, []).append(seconds)
+                times.setdefault((scenario, name), []).append(seconds)
                 if X is None:
                     print(f"{robot + '/' + scenario + '/' + str(seed):<22} {name:<11} {'failed':>11}")
                     continue
                 e = errors(X, X_true)
                 ratio = (e[0] / max(e_ours[0], 1e-12), e[1] / max(e_ours[1], 1e-12))
-                ratios.setdefault(name, []).append(ratio)
+                ratios.setdefault((scenario, name), []).append(ratio)
                 print(f"{robot + '/' + scenario + '/' + str(seed):<22} {name:<11} {e[0] * 1e3:>11.3f} "
                       f"{e[1] * 1e3:>13.4f} {ratio[0]:>8.1f} {ratio[1]:>8.1f} {seconds:>9.3f}")
-    print("\nError ratio to slamcal (median over sessions; > 1 means worse than slamcal), median wall time:")
-    for name, rs in ratios.items():
+    print("\nError ratio to slamcal (median over sessions of both robots; > 1 means worse than slamcal), "
+          "median wall time.\nOn rover sessions (planar motion) OpenCV cannot determine tz: slamcal takes it "
+          "from the floor.")
+    for (scenario, name), rs in ratios.items():
         r = np.array(rs)
-        print(f"  {name:<11} translation x{np.median(r[:, 0]):7.1f}  rotation x{np.median(r[:, 1]):7.1f}  "
-              f"time {np.median(times[name]):.3f} s")
+        print(f"  {scenario:<6} {name:<11} translation x{np.median(r[:, 0]):9.1f}  rotation x{np.median(r[:, 1]):8.1f}  "
+              f"time {np.median(times[(scenario, name)]):.3f} s")
     print("\nTable I (Pepper; mean over runs, std of the error): x y z [m], angle [rad], axis rx ry rz")
     print(f"{'':<26}{'':<6}" + "".join(f"{h:>11}" for h in ("x", "y", "z", "angle", "rx", "ry", "rz")))
     for name, runs in table.items():
