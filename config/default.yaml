@@ -49,6 +49,16 @@ validation:                    # checks at the input boundary (sessions and Zeno
   jump_speed: 3.0              # m/s: faster device motion is a SLAM relocalization jump
   jump_angular_speed: 10.0     # rad/s: likewise for rotation
 
+time:                          # clock offset and joint-state latency (estimator/timesync.py)
+  estimate: true               # calibrate searches both (written to calib.yaml); false: the two values below as given
+  offset: 0.0                  # s, device clock minus robot clock (a robot stamp u is device time u + offset);
+                               #   used until calibrated, and kept when the motion cannot tell
+  joint_latency: 0.0           # s, joint states lag the real joints (a state stamped u shows robot time u - latency)
+  max_offset: 7200.0           # s: the coarse search (rotation-speed correlation) covers +-this
+  max_joint_latency: 1.0       # s: with no base motion to tell them apart, a larger joint shift is a clock offset
+  max_std: 0.02                # s: an estimate less certain than this is not used (the values above stay)
+  min_correlation: 0.3         # normalised correlation of rotation speeds below this: no evidence, nothing changed
+
 daemon:                        # slamcal run
   prefix: slamcal              # Zenoh key prefix (e.g. robots/pepper1)
   keyframe_interval: 0.5       # s between keyframes in the graph

@@ -91,6 +91,24 @@ class CalibrationConfig:
 
 
 @dataclass(frozen=True)
+class TimeConfig:
+    """Clock offset and joint-state latency (estimator.timesync).
+
+    Signs: ``offset`` is device clock minus robot clock (calib.yaml's
+    ``time_offset``): a robot stamp u is device time u + offset. A joint state
+    stamped u reports the joints of robot time u - ``joint_latency``.
+    """
+
+    estimate: bool = True  # calibrate searches both; false: offset and joint_latency below are used as given
+    offset: float = 0.0  # s, device minus robot clock: used until estimated, and when the data cannot tell
+    joint_latency: float = 0.0  # s, joint states lag the joints: likewise
+    max_offset: float = 7200.0  # s: the coarse search covers +-this
+    max_joint_latency: float = 1.0  # s: a joint-only shift beyond this is taken for a clock offset
+    max_std: float = 0.02  # s: an estimate less certain than this is not used (the value above stays)
+    min_correlation: float = 0.3  # normalised rotation-speed correlation below this: no evidence, nothing changed
+
+
+@dataclass(frozen=True)
 class ValidationConfig:
     """Input checks at the boundary (sessions and Zenoh)."""
 
@@ -134,6 +152,7 @@ class Config:
     drift: DriftConfig = field(default_factory=DriftConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     validation: ValidationConfig = field(default_factory=ValidationConfig)
+    time: TimeConfig = field(default_factory=TimeConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     source: Path | None = None  # the file this was read from (not a YAML key)

@@ -72,14 +72,43 @@ class _Stream:
     verdicts: list[str]  # validate.StreamOrder verdicts (OK, GAP, JUMP, RETURN)
 
 
-def read_session(path: str | Path, config: Config, robot: RobotModel | None = None) -> Samples:
+@dataclass
+class SessionStreams:
+    """A session's validated streams before alignment: read once, aligned at any timing.
+
+    Stamps are each stream's own (device clock for the device pose, robot
+    clock for joints, odometry and /mount/pose). ``log_minus_stamp`` holds,
+    per topic, the median of (bag log time - header stamp) [s]: a recorder's
+    receive clock against each sender's clock, the only hint a bag carries
+    of how its clocks relate (see ``estimator.timesync``).
+    """
+
+    path: Path
+    robot: RobotModel | None
+    device: _Stream
+    joints: _Stream | None
+    odom: _Stream | None
+    mount: _Stream | None
+    floor_times: np.ndarray | None  # (F,) bag log times [s] of the /floor messages; None: config floor or none
+    floor_coefs: np.ndarray | None  # (F, 4)
+    report: InputReport  # what reading, decoding and ordering rejected
+    device_messages: int
+    log_minus_stamp: dict[str, float] = field(default_factory=dict)
+
+
+def read_session(path: str | Path, config: Config, robot: RobotModel | None = None,
+                 time_offset: float | None = None, joint_latency: float | None = None) -> Samples:
     """Validated, time-aligned samples from a session file.
 
     Args:
         path: a rosbag2 folder (MCAP or SQLite3), a rosbag2 storage file, or a ROS 1 ``.bag``.
-        config: the slamcal config (topics, robot, floor, validation).
+        config: the slamcal config (topics, robot, floor, validation, time).
         robot: the kinematics; built from ``config.robot`` when None and the
             config names a URDF.
+        time_offset: device clock minus robot clock [s] (calib.yaml's
+            ``time_offset``); None: ``config.time.offset``.
+        joint_latency: how long joint states lag the real joints [s]
+            (calib.yaml's ``joint_latency``); None: ``config.time.joint_latency``.
 
     Returns:
         One sample per accepted device pose; ``report`` holds every rejection.
@@ -87,6 +116,17 @@ def read_session(path: str | Path, config: Config, robot: RobotModel | None = No
     Raises:
         SessionError: the path is missing or not a readable bag, or it yields
             no usable device pose.
+    """
+    streams = read_streams(path, config, robot)
+    return align(streams, config, time_offset, joint_latency)
+
+
+def read_streams(path: str | Path, config: Config, robot: RobotModel | None = None) -> SessionStreams:
+    """Decode, validate, sort and de-duplicate a session's streams (no alignment yet).
+
+    Raises:
+        SessionError: the path is missing or not a readable bag, it has no
+            usable device pose, or (no URDF) no usable /mount/pose.
     """
     path = Path(path)
     if not path.exists():
@@ -105,8 +145,10 @@ def read_session(path: str | Path, config: Config, robot: RobotModel | None = No
     report = InputReport()
     raw, deserialize = _read_raw(path, wanted, report)
     vcfg = config.validation
+    lag: dict[str, float] = {}
 
-    device_values = _decode(raw[topics.device_pose], topics.device_pose, deserialize, report, msgs.pose_from_msg, vcfg)
+    device_values = _decode(raw[topics.device_pose], topics.device_pose, deserialize, report, msgs.pose_from_msg,
+                            vcfg, log_minus_stamp=lag)
     if not device_values:
         raise SessionError(
             f"{path}: no usable device pose on {topics.device_pose} "
@@ -114,38 +156,84 @@ def read_session(path: str | Path, config: Config, robot: RobotModel | None = No
         )
     device = _order(device_values, topics.device_pose, report, vcfg, jumps=True)
 
-    n = len(device.stamps)
-    keep = np.ones(n, dtype=bool)
-    breaks = np.array([v != validate.OK for v in device.verdicts], dtype=bool)
-    _drop_inside_jumps(device, topics.device_pose, keep, report)
-
-    stamps = device.stamps
-    robot_streams: list[tuple[str, _Stream, str]] = []  # (topic, stream, span reason)
     joints: _Stream | None = None
     odom: _Stream | None = None
     mount: _Stream | None = None
     if robot is not None:
         known = frozenset(robot.joint_names)
         joint_values = _decode(raw[topics.joint_states], topics.joint_states, deserialize, report,
-                               msgs.joints_from_msg, vcfg, known)
+                               msgs.joints_from_msg, vcfg, known, log_minus_stamp=lag)
         if joint_values:
             joints = _order(joint_values, topics.joint_states, report, vcfg)
-            robot_streams.append((topics.joint_states, joints, "outside_joint_span"))
         else:
             report.add(topics.joint_states, float("nan"), "no_messages",
                        "no usable joint state: every joint keeps its standing pose")
-        odom_values = _decode(raw[topics.odom], topics.odom, deserialize, report, msgs.pose_from_msg, vcfg)
+        odom_values = _decode(raw[topics.odom], topics.odom, deserialize, report, msgs.pose_from_msg, vcfg,
+                              log_minus_stamp=lag)
         if odom_values:
             odom = _order(odom_values, topics.odom, report, vcfg)
-            robot_streams.append((topics.odom, odom, "outside_joint_span"))
     else:
-        mount_values = _decode(raw[topics.mount_pose], topics.mount_pose, deserialize, report, msgs.pose_from_msg, vcfg)
+        mount_values = _decode(raw[topics.mount_pose], topics.mount_pose, deserialize, report, msgs.pose_from_msg,
+                               vcfg, log_minus_stamp=lag)
         if not mount_values:
             raise SessionError(
                 f"{path}: the config has no robot.urdf and the session has no usable "
                 f"{topics.mount_pose} (T_odom_mount) message{_why(report)}"
             )
         mount = _order(mount_values, topics.mount_pose, report, vcfg)
+    floor_times, floor_coefs = _decode_floor(raw.get(topics.floor), topics.floor, deserialize, report, config)
+    return SessionStreams(path, robot, device, joints, odom, mount, floor_times, floor_coefs, report,
+                          len(raw[topics.device_pose].items), lag)
+
+
+def align(streams: SessionStreams, config: Config, time_offset: float | None = None,
+          joint_latency: float | None = None) -> Samples:
+    """Samples at the device stamps from a session's streams, robot streams shifted in time first.
+
+    A robot stamp ``u`` is device time ``u + time_offset``; a joint state
+    stamped ``u`` reports the joints of device time ``u + time_offset -
+    joint_latency``. Odometry and /mount/pose are shifted by the clock offset
+    alone, joint states by the offset and the latency, before interpolation,
+    span and gap checks. The samples keep the device stamps.
+
+    Args:
+        streams: from ``read_streams``.
+        config: the slamcal config.
+        time_offset: device clock minus robot clock [s]; None: ``config.time.offset``.
+        joint_latency: joint states lag the joints [s]; None: ``config.time.joint_latency``.
+
+    Raises:
+        SessionError: no device pose lies inside the (shifted) robot streams.
+    """
+    time_offset = config.time.offset if time_offset is None else float(time_offset)
+    joint_latency = config.time.joint_latency if joint_latency is None else float(joint_latency)
+    topics = config.topics
+    vcfg = config.validation
+    path = streams.path
+    robot = streams.robot
+    report = InputReport()
+    report.merge(streams.report)
+    device = streams.device
+
+    n = len(device.stamps)
+    keep = np.ones(n, dtype=bool)
+    breaks = np.array([v != validate.OK for v in device.verdicts], dtype=bool)
+    _drop_inside_jumps(device, topics.device_pose, keep, report)
+
+    stamps = device.stamps
+    # Robot streams on the device clock: a robot stamp u is device time u + time_offset.
+    joint_shift = time_offset - joint_latency
+    joints = _shifted(streams.joints, joint_shift)
+    odom = _shifted(streams.odom, time_offset)
+    mount = _shifted(streams.mount, time_offset)
+    robot_streams: list[tuple[str, _Stream, str]] = []  # (topic, stream, span reason)
+    if robot is not None:
+        if joints is not None:
+            robot_streams.append((topics.joint_states, joints, "outside_joint_span"))
+        if odom is not None:
+            robot_streams.append((topics.odom, odom, "outside_joint_span"))
+    else:
+        assert mount is not None
         robot_streams.append((topics.mount_pose, mount, "outside_mount_span"))
 
     for topic, stream, span_reason in robot_streams:
@@ -154,9 +242,12 @@ def read_session(path: str | Path, config: Config, robot: RobotModel | None = No
     idx = np.flatnonzero(keep)
     if len(idx) == 0:
         spans = "; ".join(f"{t} [{s.stamps[0]:.3f}, {s.stamps[-1]:.3f}]" for t, s, _ in robot_streams)
+        timing = (f" with time_offset {time_offset:+.3f} s, joint_latency {joint_latency:+.3f} s"
+                  if time_offset or joint_latency else "")
         raise SessionError(
-            f"{path}: none of the {n} device poses lies inside the robot streams' span (device "
-            f"[{stamps[0]:.3f}, {stamps[-1]:.3f}] s; {spans} s: are the clocks offset?){_why(report)}"
+            f"{path}: none of the {n} device poses lies inside the robot streams' span{timing} (device "
+            f"[{stamps[0]:.3f}, {stamps[-1]:.3f}] s; {spans} s on the device clock: are the clocks offset? "
+            f"`slamcal calibrate` estimates the offset){_why(report)}"
         )
     at = stamps[idx]
     map_T_device = poses.from_tq(
@@ -168,7 +259,7 @@ def read_session(path: str | Path, config: Config, robot: RobotModel | None = No
     joint_names: tuple[str, ...] = ()
     joint_positions = None
     if robot is not None:
-        joint_names, joint_positions = _interpolate_joints(joints, at)
+        joint_names, joint_positions = _interpolate_joints(joints, at, joint_shift)
         footprint_T_mount = robot.footprint_T_mount_batch(joint_names, joint_positions)
         if odom is not None:
             odom_T_footprint = _interpolate_poses(odom, at)
@@ -181,7 +272,7 @@ def read_session(path: str | Path, config: Config, robot: RobotModel | None = No
         odom_T_mount = _interpolate_poses(mount, at)
         mount_frame = config.robot.mount_frame
 
-    floor = _floor(raw.get(topics.floor), topics.floor, deserialize, report, config, at)
+    floor = _floor(streams, config, at)
     segment = _segments(keep, breaks, idx)
     frames = collections.Counter(device.values[i].frame_id for i in idx if device.values[i].frame_id)
     samples = Samples(
@@ -201,9 +292,16 @@ def read_session(path: str | Path, config: Config, robot: RobotModel | None = No
     rejected = ", ".join(f"{r} {k}" for r, k in sorted(_reason_totals(report).items())) or "nothing"
     log.info(
         "%s: %d device poses -> %d samples in %d segments over %.1f s; rejected or noted: %s",
-        path, len(raw[topics.device_pose].items), len(at), int(segment[-1]) + 1, samples.duration, rejected,
+        path, streams.device_messages, len(at), int(segment[-1]) + 1, samples.duration, rejected,
     )
     return samples
+
+
+def _shifted(stream: _Stream | None, shift: float) -> _Stream | None:
+    """The stream with its stamps moved by ``shift`` [s] (values keep their own stamps)."""
+    if stream is None or shift == 0.0:
+        return stream
+    return _Stream(stream.stamps + shift, stream.values, stream.verdicts)
 
 
 def _reason_totals(report: InputReport) -> dict[str, int]:
@@ -260,9 +358,14 @@ def _read_raw(path: Path, wanted: dict[str, str], report: InputReport) -> tuple[
 
 def _decode(raw: _Raw, topic: str, deserialize: Deserializer, report: InputReport,
             convert: Callable[[object], PoseValue | JointValue], vcfg: ValidationConfig,
-            known: frozenset[str] | None = None) -> list:
-    """Decoded, validated values of a topic in arrival order; failures counted."""
+            known: frozenset[str] | None = None, log_minus_stamp: dict[str, float] | None = None) -> list:
+    """Decoded, validated values of a topic in arrival order; failures counted.
+
+    ``log_minus_stamp`` (when given) receives the median of bag log time minus
+    header stamp over the accepted values, under the topic.
+    """
     out = []
+    diffs: list[float] = []
     is_joint = raw.expected == msgs.JOINT_STATE
     check_pose = validate.check_pose
     check_joints = validate.check_joints
@@ -279,6 +382,9 @@ def _decode(raw: _Raw, topic: str, deserialize: Deserializer, report: InputRepor
             value = check_pose(value, topic, report, vcfg)
         if value is not None:
             out.append(value)
+            diffs.append(log_time - value.stamp)
+    if log_minus_stamp is not None and diffs:
+        log_minus_stamp[topic] = float(np.median(diffs))
     return out
 
 
@@ -358,8 +464,12 @@ def _segments(keep: np.ndarray, breaks: np.ndarray, idx: np.ndarray) -> np.ndarr
     return np.cumsum(flag)
 
 
-def _interpolate_joints(joints: _Stream | None, at: np.ndarray) -> tuple[tuple[str, ...], np.ndarray]:
-    """Joint positions at the stamps ``at`` [rad, m], linear per joint, in first-reported order."""
+def _interpolate_joints(joints: _Stream | None, at: np.ndarray, shift: float = 0.0) -> tuple[tuple[str, ...], np.ndarray]:
+    """Joint positions at the stamps ``at`` [rad, m], linear per joint, in first-reported order.
+
+    ``shift`` [s] is added to each joint state's own stamp first (the stream's
+    clock onto the stamps' clock).
+    """
     if joints is None:
         return (), np.zeros((len(at), 0))
     groups: dict[tuple[str, ...], list[JointValue]] = collections.defaultdict(list)
@@ -367,7 +477,7 @@ def _interpolate_joints(joints: _Stream | None, at: np.ndarray) -> tuple[tuple[s
         groups[v.names].append(v)
     series: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
     for names, group in groups.items():
-        st = np.array([v.stamp for v in group])
+        st = np.array([v.stamp for v in group]) + shift
         pos = np.array([v.positions for v in group])
         for j, name in enumerate(names):
             s = series.setdefault(name, ([], []))
@@ -393,14 +503,11 @@ def _interpolate_poses(stream: _Stream, at: np.ndarray) -> np.ndarray:
     return poses.interpolate(stream.stamps, T, np.clip(at, stream.stamps[0], stream.stamps[-1]))
 
 
-def _floor(raw: _Raw | None, topic: str, deserialize: Deserializer, report: InputReport, config: Config,
-           at: np.ndarray) -> np.ndarray | None:
-    """The floor [a, b, c, d] in map (unit normal) at each stamp, (N, 4); None when there is none."""
-    if config.floor is not None:
-        coef = np.array([*config.floor.normal, config.floor.offset], dtype=float)
-        return np.tile(coef, (len(at), 1))
-    if raw is None:
-        return None
+def _decode_floor(raw: _Raw | None, topic: str, deserialize: Deserializer, report: InputReport,
+                  config: Config) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The /floor messages' log times (F,) [s] and coefficients (F, 4), sorted; (None, None) when none."""
+    if config.floor is not None or raw is None:
+        return None, None
     times: list[float] = []
     coefs: list[np.ndarray] = []
     for log_time, data, _conn in raw.items:
@@ -414,10 +521,23 @@ def _floor(raw: _Raw | None, topic: str, deserialize: Deserializer, report: Inpu
             times.append(log_time)
             coefs.append(value.coef)
     if not coefs:
-        return None
+        return None, None
     order = np.argsort(times, kind="stable")
-    ft = np.asarray(times)[order]
-    fc = np.asarray(coefs)[order]
+    return np.asarray(times)[order], np.asarray(coefs)[order]
+
+
+def _floor(streams: SessionStreams, config: Config, at: np.ndarray) -> np.ndarray | None:
+    """The floor [a, b, c, d] in map (unit normal) at each stamp, (N, 4); None when there is none.
+
+    The config's plane, else the latest /floor message logged at or before
+    the stamp, else the first one. (The floor is the device's, in map: its
+    log time is not shifted.)
+    """
+    if config.floor is not None:
+        coef = np.array([*config.floor.normal, config.floor.offset], dtype=float)
+        return np.tile(coef, (len(at), 1))
+    if streams.floor_times is None:
+        return None
+    ft, fc = streams.floor_times, streams.floor_coefs
     pick = np.clip(np.searchsorted(ft, at, side="right") - 1, 0, len(ft) - 1)
     return fc[pick]
-

@@ -133,8 +133,8 @@ class SimOptions:
             raise InputError(f"simulate: odom_drift must be in [0, 0.2], got {self.odom_drift}")
         if self.lag is not None and abs(self.lag) > 2.0:
             raise InputError(f"simulate: lag must be within 2 s, got {self.lag}")
-        if abs(self.clock_offset) > 10.0:
-            raise InputError(f"simulate: clock_offset must be within 10 s, got {self.clock_offset}")
+        if abs(self.clock_offset) > 86400.0:
+            raise InputError(f"simulate: clock_offset must be within a day (86400 s), got {self.clock_offset}")
         if self.start - abs(self.clock_offset) - abs(self.lag or 0.0) < 1.0:
             raise InputError(f"simulate: start {self.start} s leaves robot stamps at or below 0")
         if self.start > 4e9:
@@ -535,6 +535,28 @@ def _load_robot(robot: str, options: SimOptions) -> _Robot:
 # --------------------------------------------------------------------------- clocks
 
 
+def _core_noise(ss: np.random.SeedSequence, t: np.ndarray, core: tuple[float, float],
+                sigma: float | tuple[float, ...], columns: int | None = None) -> list[np.ndarray]:
+    """White noise at times t [s]: inside [-core[0], core[1]] drawn first from ``ss``, as if alone.
+
+    With ``sigma`` a float: one (N, columns) array; with a tuple: one (N,) array per sigma, drawn
+    in turn. Times outside the core (the extra margin of a clock offset) draw from a stream of
+    their own, so the core samples get the same values whatever the margin.
+    """
+    inside = (t >= -core[0] - 1e-9) & (t <= core[1] + 1e-9)
+    rng = np.random.default_rng(ss)
+    extra = np.random.default_rng(np.random.SeedSequence(ss.entropy, spawn_key=(*ss.spawn_key, 1_000_003)))
+    sigmas = (sigma,) if not isinstance(sigma, tuple) else sigma
+    out = []
+    for sig in sigmas:
+        shape = (len(t), columns) if not isinstance(sigma, tuple) else (len(t),)
+        n = np.empty(shape)
+        n[inside] = rng.normal(0.0, sig, (int(inside.sum()),) + shape[1:])
+        n[~inside] = extra.normal(0.0, sig, (int((~inside).sum()),) + shape[1:])
+        out.append(n)
+    return out
+
+
 def _grid_ns(rate: float, t_from: float, t_to: float, phase: float) -> np.ndarray:
     """Sample times [ns from the start] ``phase + k / rate`` within [t_from, t_to] s.
 
@@ -790,8 +812,12 @@ def write_session(robot: str, scenario: str, seed: int, out: str | Path, options
     joint_stamp = _written_ns(start_ns + offset_ns + joint_rel)
     joint_true = (joint_stamp - offset_ns - start_ns) * 1e-9
     joint_values = joints_at(joint_true - lag)
+    # Robot streams run |clock_offset| longer at both ends; the samples the synchronised session
+    # has get the very same noise (so that sessions differing only in offset compare fairly).
+    core = (0.05 + abs(lag), t_end + 0.05 + abs(lag))
     if noise and options.joint_noise > 0:
-        joint_values = joint_values + np.random.default_rng(joint_ss).normal(0.0, options.joint_noise, joint_values.shape)
+        joint_values = joint_values + _core_noise(joint_ss, joint_true, core, options.joint_noise,
+                                                  joint_values.shape[1])[0]
 
     # Odometry: drives and turns, with scale errors (slow drift) and white noise.
     has_odom = scenario in ("rover", "rover-nofloor", "drift")
@@ -806,10 +832,10 @@ def write_session(robot: str, scenario: str, seed: int, out: str | Path, options
         ox, oy, oyaw, _ = tl.base(odom_true, scale_d, scale_r)
         odom_T = _planar(ox, oy, oyaw)
         if noise:
-            o_rng = np.random.default_rng(odom_ss)
-            odom_T = _planar(ox + o_rng.normal(0, options.odom_translation_noise, len(ox)),
-                             oy + o_rng.normal(0, options.odom_translation_noise, len(ox)),
-                             oyaw + o_rng.normal(0, options.odom_rotation_noise, len(ox)))
+            nx, ny, nyaw = _core_noise(odom_ss, odom_true, core,
+                                       (options.odom_translation_noise, options.odom_translation_noise,
+                                        options.odom_rotation_noise))
+            odom_T = _planar(ox + nx, oy + ny, oyaw + nyaw)
 
     # The floor as the device sees it, ~1 Hz (no header: its time is the log time).
     has_floor = scenario != "rover-nofloor"
@@ -1083,7 +1109,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--floor-offset-noise", type=float, default=d.floor_offset_noise, metavar="M")
     parser.add_argument("--lag", type=float, metavar="S", help="joint states lag the joints (swing: 0.15, else 0)")
     parser.add_argument("--clock-offset", type=float, default=d.clock_offset, metavar="S",
-                        help="robot stamps minus device stamps")
+                        help="robot stamps minus device stamps (calib.yaml's time_offset is minus this);"
+                             " beyond --start - 1 s also raise --start")
     parser.add_argument("--start", type=float, default=d.start, metavar="S", help="first device stamp")
     parser.add_argument("--yaw-joint", metavar="NAME", help="head joint turning about up (default: found)")
     parser.add_argument("--pitch-joint", metavar="NAME", help="head joint turning about a horizontal axis")

@@ -230,7 +230,7 @@ def _atomic_write(path: Path, text: str) -> None:
 
 def import_trajectories(
     mount: str | Path, device: str | Path, fmt: str, out: str | Path, force: bool = False,
-    report: InputReport | None = None,
+    report: InputReport | None = None, time_offset: float = 0.0,
 ) -> Path:
     """Two trajectories into a session ``out/session`` and its config ``out/config.yaml``.
 
@@ -241,6 +241,9 @@ def import_trajectories(
         out: the folder to write into (created).
         force: replace an existing ``session`` and ``config.yaml`` there.
         report: filled with the rows sorted, de-duplicated or normalised.
+        time_offset: device clock minus mount clock [s] (calib.yaml's ``time_offset``):
+            the mount stamps are written plus this, on the device clock. 0: as they are
+            (``slamcal calibrate`` finds the offset itself); see ``estimate_import_offset``.
 
     Returns:
         The session folder.
@@ -259,6 +262,7 @@ def import_trajectories(
                 raise SessionError(f"{existing} exists already (use --force to replace it)")
     mount_stamps, mount_t, mount_q = _load(mount, fmt, report, None, "mount")
     device_stamps, device_t, device_q = _load(device, fmt, report, None, "device")
+    mount_stamps = mount_stamps + float(time_offset)
     topics = TopicsConfig()
     out.mkdir(parents=True, exist_ok=True)
     with SessionWriter(session, overwrite=force) as writer:
@@ -274,6 +278,8 @@ def import_trajectories(
         f"#   {topics.device_pose} (T_map_device, frame '{DEVICE_FRAME}'): {device.resolve()}\n"
         "# There is no robot.urdf, so no footprint: only `slamcal calibrate` applies.\n"
     )
+    if time_offset:
+        text += f"# The mount stamps were written plus {float(time_offset):.6f} s (device - mount clock).\n"
     body = {"robot": {"urdf": None, "mount_frame": "mount"},
             "topics": {"device_pose": topics.device_pose, "mount_pose": topics.mount_pose}}
     if fmt == "opencv":
@@ -286,6 +292,20 @@ def import_trajectories(
     return session
 
 
+def estimate_import_offset(mount: str | Path, device: str | Path, fmt: str, max_offset: float = 7200.0):
+    """The clock offset (device minus mount clock) between two trajectory files, from their rotations.
+
+    Returns:
+        ``estimator.timesync.OffsetEstimate`` (``accepted`` false when the motion cannot tell).
+    """
+    from estimator.config import TimeConfig
+    from estimator.timesync import estimate_time_offset
+
+    m_stamps, _, m_q = _load(Path(mount), fmt, None, None, "mount")
+    d_stamps, _, d_q = _load(Path(device), fmt, None, None, "device")
+    return estimate_time_offset(d_stamps, d_q, m_stamps, m_q, TimeConfig(max_offset=max_offset))
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of `slamcal import`."""
     parser.add_argument("--mount", required=True, type=Path, help="T_odom_mount poses of the mount (robot side)")
@@ -296,6 +316,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              " twice); default: csv for .csv, opencv for .yml, else tum")
     parser.add_argument("--out", required=True, type=Path, help="folder for session/ and config.yaml")
     parser.add_argument("--force", action="store_true", help="replace an existing session and config")
+    parser.add_argument("--time-offset", default=None, metavar="S|auto",
+                        help="device clock minus mount clock [s]: the mount stamps are written on the device clock;"
+                             " 'auto' finds it from the rotations (+-2 h); default: stamps as they are"
+                             " (slamcal calibrate finds the offset itself)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -303,7 +327,24 @@ def main(args: argparse.Namespace) -> int:
     suffix = args.mount.suffix.lower()
     fmt = args.format or {".csv": "csv", ".yml": "opencv", ".yaml": "opencv"}.get(suffix, "tum")
     report = InputReport()
-    session = import_trajectories(args.mount, args.device, fmt, args.out, force=args.force, report=report)
+    offset = 0.0
+    if args.time_offset is not None:
+        if args.time_offset == "auto":
+            est = estimate_import_offset(args.mount, args.device, fmt)
+            if not est.accepted:
+                raise InputError(f"--time-offset auto: {est.reason}; give the offset in seconds")
+            offset = est.time_offset
+            print(f"time offset (device - mount clock): {offset:+.4f} s +- {est.std * 1e3:.2f} ms "
+                  f"(rotation-speed correlation {est.correlation:.2f}); mount stamps shifted by it")
+        else:
+            try:
+                offset = float(args.time_offset)
+            except ValueError:
+                raise InputError(f"--time-offset: expected seconds or 'auto', got {args.time_offset!r}") from None
+            if not np.isfinite(offset):
+                raise InputError(f"--time-offset: expected a finite number, got {args.time_offset!r}")
+    session = import_trajectories(args.mount, args.device, fmt, args.out, force=args.force, report=report,
+                                  time_offset=offset)
     print(f"wrote {session} and {args.out / 'config.yaml'}")
     for path in (args.mount, args.device):
         fixed = {reason: report.count(reason, str(path))
