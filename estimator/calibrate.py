@@ -25,6 +25,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import gtsam
 import numpy as np
@@ -41,6 +42,10 @@ from estimator.config import Config
 from estimator.errors import CalibrationError, UndeterminedError
 from estimator.samples import Samples
 from factors.world import world_error, world_factor
+
+if TYPE_CHECKING:
+    from estimator.kinematics import RobotModel
+    from estimator.timesync import Timing
 
 log = logging.getLogger(__name__)
 
@@ -111,7 +116,7 @@ class CalibrationResult:
     closed_form: gtsam.Pose3
     residuals: dict[str, float] = field(default_factory=dict)
     seconds: float = 0.0
-    timing: object | None = None  # estimator.timesync.Timing the samples were aligned with
+    timing: Timing | None = None  # the clock offset and joint latency the samples were aligned with
     samples: Samples | None = None  # set by calibrate_session: the aligned samples
 
     @property
@@ -630,7 +635,7 @@ def observability(X: gtsam.Pose3, terms: _Terms) -> dict[str, str]:
     return result
 
 
-def calibrate_session(path: str | Path, config: Config, robot: object | None = None) -> CalibrationResult:
+def calibrate_session(path: str | Path, config: Config, robot: RobotModel | None = None) -> CalibrationResult:
     """Read a session, find its clock offset and joint latency, align it with them, and calibrate.
 
     The timing search (``estimator.timesync.estimate_timing``) always runs
@@ -656,7 +661,7 @@ def calibrate_session(path: str | Path, config: Config, robot: object | None = N
     return result
 
 
-def calibrate(samples: Samples, config: Config, timing: object | None = None) -> CalibrationResult:
+def calibrate(samples: Samples, config: Config, timing: Timing | None = None) -> CalibrationResult:
     """Estimate X = mount_T_device from a session's motions (and floor).
 
     Args:
