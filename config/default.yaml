@@ -31,6 +31,7 @@ noise:                         # 1-sigma input noise
   odom_rotation: 0.002         # rad, per relative odometry motion
   floor_distance: 0.005        # m, footprint origin to the floor plane
   floor_angle: 0.005           # rad, footprint z axis to the floor normal
+  motion_drift: 0.0            # fraction of a motion's length and angle added as 1 sigma (tracking drift, VIO)
   robust_k: 3.0                # Huber threshold, in sigmas: one bad pair cannot drag the answer
 
 drift:                         # random walk of the attachment offset (strap slip)

@@ -222,6 +222,25 @@ def _device_sigmas(config: Config) -> tuple[np.ndarray, np.ndarray]:
     return device, robot
 
 
+def _pair_covariance(A: np.ndarray | gtsam.Pose3, B: np.ndarray | gtsam.Pose3, s_dev: np.ndarray, s_rob: np.ndarray,
+                     X: gtsam.Pose3, config: Config) -> np.ndarray:
+    """Covariance of a pair's hand-eye residual: per-pose noise, plus drift in proportion to the motion.
+
+    Odometry and visual-inertial tracking drift by a fraction of the distance
+    and angle travelled (``noise.motion_drift``); long motions get
+    correspondingly larger sigmas, so they cannot drag the rotation.
+    """
+    cov = factors.motion_covariance(A, B, s_dev[:3], s_dev[3:], s_rob[:3], s_rob[3:], X)
+    drift = config.noise.motion_drift
+    if drift > 0.0:
+        B3 = poses.to_pose3(B) if isinstance(B, np.ndarray) else B
+        length = float(np.linalg.norm(B3.translation()))
+        angle = float(np.linalg.norm(gtsam.Rot3.Logmap(B3.rotation())))
+        cov[:3, :3] += np.eye(3) * (drift * angle) ** 2
+        cov[3:, 3:] += np.eye(3) * (drift * length) ** 2
+    return cov
+
+
 def _planar_increments(odom_T_footprint: np.ndarray) -> np.ndarray | None:
     """(dx, dy, dyaw) between consecutive odometry poses, or None if the odometry is not planar."""
     if odom_T_footprint is None or len(odom_T_footprint) < 2:
@@ -438,7 +457,7 @@ def refine(samples: Samples, pairs: MotionPairs, X0: gtsam.Pose3, config: Config
     def build(X_lin: gtsam.Pose3) -> gtsam.NonlinearFactorGraph:
         graph = gtsam.NonlinearFactorGraph()
         for p in use_pairs:
-            cov = factors.motion_covariance(pairs.A[p], pairs.B[p], s_dev[:3], s_dev[3:], s_rob[:3], s_rob[3:], X_lin)
+            cov = _pair_covariance(pairs.A[p], pairs.B[p], s_dev, s_rob, X_lin, config)
             model = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Gaussian.Covariance(cov))
             graph.add(factors.handeye_factor(X_KEY, pairs.A[p], pairs.B[p], model))
         for k in stretches.samples:
@@ -526,7 +545,7 @@ def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, s
     for p in use_pairs:
         A = poses.to_pose3(pairs.A[p])
         B = poses.to_pose3(pairs.B[p])
-        cov = factors.motion_covariance(A, B, s_dev[:3], s_dev[3:], s_rob[:3], s_rob[3:], X)
+        cov = _pair_covariance(A, B, s_dev, s_rob, X, config)
         W = np.linalg.inv(cov)
         Hl: list = []
         e = factors.handeye_error(A, B, X, X, Hl)

@@ -69,6 +69,7 @@ class NoiseConfig:
     odom_rotation: float = 0.002  # rad, per relative odometry motion
     floor_distance: float = 0.005  # m, footprint origin to floor plane
     floor_angle: float = 0.005  # rad, footprint z axis to floor normal
+    motion_drift: float = 0.0  # fraction of a motion's length and angle that tracking drift adds as 1 sigma
     robust_k: float = 3.0  # Huber threshold, in sigmas
 
 
