@@ -330,6 +330,31 @@ def smooth(
                         samples.map_frame, final.mount_frame, final, info)
 
 
+def read_timed_session(path: str | Path, config: Config, robot: RobotModel,
+                       calibration: Calibration | None, estimate: bool = True) -> tuple[Samples, Any]:
+    """A session aligned on the device clock, with the clock offset and joint latency it shows.
+
+    With ``estimate`` (and ``time.estimate``) the timing is estimated on the
+    session itself; where its motion cannot tell, and without ``estimate``
+    (``--no-adjust``: the data as calibrated), the calibration's
+    ``time_offset`` and ``joint_latency`` stand, else the config's ``time``.
+    """
+    import dataclasses
+
+    from estimator.session import align, read_streams
+    from estimator.timesync import estimate_timing, timing_from_calibration
+
+    if calibration is not None and "time_offset" in calibration.extra:
+        known = timing_from_calibration(calibration)
+        config = dataclasses.replace(config, time=dataclasses.replace(
+            config.time, offset=known.time_offset, joint_latency=known.joint_latency))
+    if not estimate:
+        config = dataclasses.replace(config, time=dataclasses.replace(config.time, estimate=False))
+    streams = read_streams(path, config, robot)
+    timing = estimate_timing(streams, config)
+    return align(streams, config, timing.time_offset, timing.joint_latency), timing
+
+
 def write_bag(result: SmoothResult, path: str | Path) -> Path:
     """The smoothed session as rosbag2 MCAP: ``/footprint/pose`` per pose, ``/calibration`` per keyframe."""
     t, q = poses.to_tq(result.map_T_footprint)
@@ -382,7 +407,8 @@ def main(args: argparse.Namespace) -> int:
             raise ConfigError(f"{args.calibration}: mount_frame '{calibration.mount_frame}' differs from the "
                               f"config's robot.mount_frame '{config.robot.mount_frame}'")
     robot = RobotModel(config.robot)
-    samples = read_session(args.session, config, robot)
+    samples, timing = read_timed_session(args.session, config, robot, calibration, estimate=not args.no_adjust)
+    print(timing.summary())
     bar = None if getattr(args, "quiet", False) or len(samples) < PROGRESS_POSES else ProgressBar()
     result = smooth(samples, config, calibration, adjust=not args.no_adjust, progress=bar)
     write_tum_trajectory(result, args.out)

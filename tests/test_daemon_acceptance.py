@@ -82,6 +82,9 @@ def test_swing_through_the_daemon_with_a_wrong_calibration(simulated, tmp_path: 
     assert raw.max() > 0.30, raw.max()
     assert error.max() < 0.10, error.max()
     assert status["solver_failures"] == 0
+    # Issue 7's bound for the daemon on the lagging swing: < 3 cm (the per-frame alignment about
+    # the mount removes the pitch part of the lag; the yaw part moves the footprint little).
+    assert error.max() < 0.03, error.max()
 
 
 @pytest.mark.slow

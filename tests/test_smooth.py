@@ -16,6 +16,7 @@ import pytest
 from estimator import graph as g
 from estimator import messages as msgs
 from estimator import smooth as sm
+from estimator.kinematics import RobotModel
 from estimator.calibration_io import Calibration, read_calibration
 from estimator.config import Config
 from estimator.errors import ConfigError, SessionError, SlamcalError
@@ -142,7 +143,12 @@ def test_cli_writes_a_tum_file_evo_reads_and_a_bag(swing, tmp_path, bag_messages
     assert len(stamps) == len(swing.samples)
     assert np.all(np.diff(stamps) > 0)
     assert np.allclose(np.linalg.norm(quat, axis=1), 1.0, atol=1e-9)
-    want = sm.smooth(swing.samples, swing.config, read_calibration(cal_path))
+    # The CLI estimates the session's own timing (the swing's joints lag 0.15 s) before smoothing.
+    calibration = read_calibration(cal_path)
+    timed, timing = sm.read_timed_session(swing.folder / "session", swing.config, RobotModel(swing.config.robot),
+                                          calibration)
+    assert timing.joint_latency == pytest.approx(0.15, abs=1e-3)
+    want = sm.smooth(timed, swing.config, calibration)
     assert np.allclose(xyz, want.map_T_footprint[:, :3, 3], atol=1e-9)
     assert np.allclose(stamps, swing.samples.stamps, atol=1e-9)
     # The bag: one footprint per pose in the map frame, X per keyframe in the mount frame.
@@ -224,3 +230,17 @@ def test_gauss_newton_matches_levenberg_marquardt(swing):
     for k in range(len(kfs)):
         d = gtsam.Pose3.Logmap(ours.atPose3(g.x_key(k)).between(lm.atPose3(g.x_key(k))))
         assert np.abs(d).max() < 1e-4
+
+
+def test_swing_smoothing_with_the_estimated_joint_latency(swing):
+    """Issue 7: with the latency found on the session itself, smoothing's max error < 2 cm."""
+    calibration = read_calibration(swing.folder / "calibration_supplied.yaml")
+    timed, timing = sm.read_timed_session(swing.folder / "session", swing.config, RobotModel(swing.config.robot),
+                                          calibration)
+    assert timing.joint_latency == pytest.approx(0.15, abs=1e-3)
+    result = sm.smooth(timed, swing.config, calibration)
+    truth = load_truth(swing.folder)
+    idx = np.searchsorted(truth.stamps, timed.stamps)
+    error = g.horizontal_errors(result.map_T_footprint, truth.map_T_footprint[idx],
+                                np.asarray(truth.scenario["floor_coef"]))
+    assert error.max() < 0.02, error.max()
