@@ -311,7 +311,10 @@ def run_demo(
 
         t0 = time.perf_counter()
         progress("smoothing the swing session offline (slamcal smooth, and --no-adjust)...")
-        smoothed = sm.write_tum_trajectory(sm.smooth(samples_s, config_s, cal), swing_dir / f"traj{suffix}.tum")
+        # As `slamcal smooth` does: the session's own clock offset and joint latency first.
+        timed_s, timing = sm.read_timed_session(swing_dir / "session", config_s, RobotModel(config_s.robot), cal)
+        progress(f"  {timing.summary()}")
+        smoothed = sm.write_tum_trajectory(sm.smooth(timed_s, config_s, cal), swing_dir / f"traj{suffix}.tum")
         raw = sm.write_tum_trajectory(sm.smooth(samples_s, config_s, cal, adjust=False),
                                       swing_dir / f"traj_noadjust{suffix}.tum")
         timed("smooth", t0)
