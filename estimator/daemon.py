@@ -25,13 +25,16 @@ field                    meaning
 ``inputs``               per input key (``device/pose``, ``joint_states``,
                          ``odom``, ``floor``): ``received`` (samples that
                          arrived), ``accepted`` (handed to the estimator),
-                         ``rejected`` (dropped), ``rate_hz`` (arrivals per
-                         second since the previous status)
+                         ``rejected`` (messages dropped; received = accepted
+                         + rejected + those still queued), ``rate_hz``
+                         (arrivals per second since the previous status)
 ``rejected``             dropped inputs by key and reason:
-                         ``{key: {reason: n}}``; reasons are those of
+                         ``{key: {reason: n}}`` (a message dropped for two
+                         reasons counts under both); reasons are those of
                          ``estimator.validate`` (``nan``, ``quaternion_not_unit``,
                          ``duplicate_stamp``, ``out_of_order``, ...) plus
-                         ``decode_error`` (not a CDR message of the key's type),
+                         ``decode_error`` (not a CDR message of the key's type,
+                         or larger than ``MAX_PAYLOAD``),
                          ``wrong_type`` (the encoding names another type or is
                          not CDR), ``queue_full`` (the worker fell behind),
                          ``invalid`` (dropped without a named reason) and
@@ -40,7 +43,8 @@ field                    meaning
                          (``quaternion_normalised``, ``gap``,
                          ``relocalization_jump``, ``empty_frame_id``,
                          ``clock_reset``: stamps restarted more than 2 s back,
-                         the stream starts afresh, ...)
+                         or 5 messages in a row came before the stream's last
+                         stamp: the stream starts afresh, ...)
 ``outputs``              messages published: ``footprint/pose``,
                          ``calibration``, ``status``
 ``latency_ms``           per-pose path, from the device pose's arrival in the
@@ -67,16 +71,25 @@ field                    meaning
                          at start)
 =======================  ======================================================
 
+Log: every rejection and note is logged too, under the key and the reason of
+the status (``slamcal/device/pose: rejected (nan): <detail>``): the first of
+each (key, reason) with its detail, then a count at most every ``LOG_PERIOD``
+seconds (rejections, gaps, relocalizations and clock resets as warnings, other
+notes as info), so that a flood of bad input cannot flood the log.
+
 State file: YAML, written every ``daemon.state_period`` seconds and at
 SIGTERM/SIGINT to a temporary file, fsynced and renamed over the old one (it
-is always either the old or the new state); restored at start. An unreadable
-state file is moved aside (``<file>.unreadable``) and the daemon starts fresh.
+is always either the old or the new state, whenever the daemon is killed);
+restored at start, when the temporaries a killed daemon left beside it are
+removed. An unreadable state file is moved aside (``<file>.unreadable``) and
+the daemon starts fresh.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import glob
 import json
 import logging
 import math
@@ -113,6 +126,13 @@ CALIBRATION_PERIOD = 1.0  # s between /calibration messages when nothing changed
 # stream starts afresh and the sample carries the event "clock_reset".
 CLOCK_RESET = 2.0
 CLOCK_RESET_EVENT = "clock_reset"
+# So many messages in a row before the stream's last stamp (in order among themselves)
+# are a source clock that stepped back by less than CLOCK_RESET: the stream starts afresh too.
+CLOCK_RESET_RUN = 5
+MAX_PAYLOAD = 1 << 20  # bytes: no input message of the contract comes near this
+REPORT_DETAILS = 4  # rejection details kept per message (for the log)
+LOG_PERIOD = 10.0  # s between log lines of one (key, reason) after its first
+LOUD_NOTES = frozenset({"relocalization_jump", "relocalization_return", CLOCK_RESET_EVENT, "gap"})
 
 
 # --------------------------------------------------------------------------- the estimator interface
@@ -521,6 +541,10 @@ def default_state_file(config: Config, prefix: str) -> Path:
     return Path(f"{prefix.replace('/', '_')}.state.yaml")
 
 
+def _one_line(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}"
+
+
 def _finite(value: Any) -> Any:
     """JSON/YAML-ready data: numpy to plain, non-finite floats to None."""
     if isinstance(value, dict):
@@ -560,6 +584,7 @@ class Daemon:
         self.received: collections.Counter[str] = collections.Counter()
         self.accepted: collections.Counter[str] = collections.Counter()
         self.rejected: collections.Counter[tuple[str, str]] = collections.Counter()
+        self.dropped: collections.Counter[str] = collections.Counter()  # messages dropped, by key
         self.notes: collections.Counter[tuple[str, str]] = collections.Counter()
         self.outputs: collections.Counter[str] = collections.Counter()
         self.estimator_errors: collections.Counter[str] = collections.Counter()
@@ -578,6 +603,8 @@ class Daemon:
         self._rate_mark = (time.monotonic(), collections.Counter[str]())
         self._robot_joints: frozenset[str] | None = None
         self._last_joint_names: set[str] = set()
+        self._behind: dict[str, tuple[int, float]] = {}  # key -> (run of stamps behind the stream, the last)
+        self._log_marks: dict[tuple[str, str], tuple[float, int]] = {}  # (key, reason) -> (logged at, count then)
         robot = getattr(estimator, "robot", None)
         if isinstance(robot, RobotModel):
             self._robot_joints = frozenset(robot.joint_names)
@@ -646,26 +673,33 @@ class Daemon:
             try:
                 encoding = str(sample.encoding)
                 payload = sample.payload.to_bytes()
-                report = InputReport(max_kept=0)
+                report = InputReport(max_kept=REPORT_DETAILS)
                 value = None
                 named = zio.type_from_encoding(encoding)
                 if named is not None and named != expected:
                     report.add(kind, math.nan, "wrong_type", f"encoding names {named}, expected {expected}")
                 elif named is None and not (zio.is_cdr(encoding) or encoding.startswith("zenoh/bytes")):
                     report.add(kind, math.nan, "wrong_type", f"encoding {encoding}, expected application/cdr")
+                elif len(payload) > MAX_PAYLOAD:
+                    report.add(kind, math.nan, "decode_error",
+                               f"{len(payload)} bytes, more than any {expected} slamcal takes ({MAX_PAYLOAD})")
                 else:
                     try:
                         msg = msgs.deserialize(payload, expected)  # type: ignore[arg-type]
-                    except msgs.DecodeError as exc:
-                        report.add(kind, math.nan, "decode_error", str(exc))
-                    else:
                         value = decode(msg, report)
+                    except Exception as exc:  # noqa: BLE001 - whatever a damaged payload makes the decoder raise
+                        report.add(kind, math.nan, "decode_error", _one_line(exc))
+                        value = None
                 self._accept(kind, value, report, t_recv)
             except Exception as exc:  # noqa: BLE001 - a callback must never raise into Zenoh
+                line = None
                 with self._lock:
                     self.received[kind] += 1
+                    self.dropped[kind] += 1
                     self.rejected[(kind, "internal_error")] += 1
-                log.debug("callback on %s: %s", kind, exc, exc_info=True)
+                    line = self._log_line(kind, "internal_error", True, _one_line(exc))
+                if line is not None:
+                    log.warning(*line, exc_info=True)
 
         return on_sample
 
@@ -677,13 +711,57 @@ class Daemon:
                 queued = True
             except queue.Full:
                 report.add(kind, math.nan, "queue_full", "the worker fell behind")
+        lines = []
         with self._lock:
             self.received[kind] += 1
             target = self.notes if queued else self.rejected
             for (_, reason), n in report.counts.items():
                 target[(kind, reason)] += n
-            if not queued and not report.counts:
-                self.rejected[(kind, "invalid")] += 1
+            if not queued:
+                self.dropped[kind] += 1
+                if not report.counts:
+                    self.rejected[(kind, "invalid")] += 1
+                    report.add(kind, math.nan, "invalid", "dropped by validation")
+            for (_, reason) in report.counts:
+                detail = next((r.detail for r in report.rejections if r.reason == reason), "")
+                line = self._log_line(kind, reason, not queued, detail)
+                if line is not None:
+                    lines.append(line)
+        for line in lines:
+            log.log(logging.WARNING if not queued else logging.INFO, *line)
+
+    def _log_line(self, kind: str, reason: str, rejected: bool, detail: str) -> tuple[Any, ...] | None:
+        """The log line due for one more (key, reason) event, or None (call with ``_lock`` held).
+
+        The first event of each (key, reason) is logged with its detail; later
+        ones as a count, at most every ``LOG_PERIOD`` seconds per (key, reason).
+        """
+        now = time.monotonic()
+        mark = (kind, reason)
+        counter = self.rejected if rejected else self.notes
+        total = counter[mark]
+        seen = self._log_marks.get(mark)
+        what = "rejected" if rejected else "noted"
+        if seen is None:
+            self._log_marks[mark] = (now, total)
+            return ("%s: %s (%s): %s [first of its kind; counted under the status' %s]",
+                    self.keys.key(kind), what, reason, detail or "-", "rejected" if rejected else "notes")
+        t_last, n_last = seen
+        if now - t_last < LOG_PERIOD:
+            return None
+        self._log_marks[mark] = (now, total)
+        return ("%s: %s (%s): %d more in %.0f s (%d in all); the last: %s",
+                self.keys.key(kind), what, reason, total - n_last, now - t_last, total, detail or "-")
+
+    def _count_event(self, kind: str, reason: str, rejected: bool, detail: str) -> None:
+        """Count one rejection or note of the worker (order, gaps, jumps) and log it when due."""
+        with self._lock:
+            (self.rejected if rejected else self.notes)[(kind, reason)] += 1
+            if rejected:
+                self.dropped[kind] += 1
+            line = self._log_line(kind, reason, rejected, detail)
+        if line is not None:
+            log.log(logging.WARNING if rejected or reason in LOUD_NOTES else logging.INFO, *line)
 
     def _decode_pose(self, msg: Any, report: InputReport) -> Any:
         return validate.check_pose(msgs.pose_from_msg(msg), zio.DEVICE_POSE, report, self.config.validation)
@@ -752,7 +830,16 @@ class Daemon:
         event = validate.OK
         order = self._order.get(kind)
         if order is not None:
-            reset = order.last_stamp is not None and v.stamp < order.last_stamp - CLOCK_RESET
+            last = order.last_stamp
+            reset = last is not None and v.stamp < last - CLOCK_RESET
+            behind, behind_last = self._behind.get(kind, (0, -math.inf))
+            if last is not None and not reset and v.stamp < last:
+                # A run of messages all before the stream's last stamp, but in order among
+                # themselves, is a source whose clock stepped back (NTP, a restart), not
+                # stragglers: after CLOCK_RESET_RUN of them the stream starts afresh.
+                behind = behind + 1 if behind and v.stamp > behind_last else 1
+                self._behind[kind] = (behind, v.stamp)
+                reset = behind >= CLOCK_RESET_RUN
             if reset:
                 # The source restarted (or a session is replayed again): a fresh
                 # stream, not a stream of out-of-order messages.
@@ -769,14 +856,17 @@ class Daemon:
                 if event not in validate.DROPPED:
                     self._last_joint_names = set(v.names)
             if event in validate.DROPPED:
-                with self._lock:
-                    self.rejected[(kind, event)] += 1
+                self._count_event(kind, event, True, f"stamp {v.stamp:.6f} s, the stream's last {last:.6f} s")
                 return False
+            self._behind.pop(kind, None)
             if reset:
                 event = CLOCK_RESET_EVENT
             if event != validate.OK:
-                with self._lock:
-                    self.notes[(kind, event)] += 1
+                detail = {
+                    CLOCK_RESET_EVENT: f"stamps went back from {last} to {v.stamp:.6f} s: the stream starts afresh",
+                    validate.GAP: f"nothing for {v.stamp - (last or v.stamp):.3f} s before {v.stamp:.6f} s",
+                }.get(event, f"at {v.stamp:.6f} s")
+                self._count_event(kind, event, False, detail)
         with self._lock:
             self.accepted[kind] += 1
         est = self.estimator
@@ -846,6 +936,7 @@ class Daemon:
             received = collections.Counter(self.received)
             accepted = collections.Counter(self.accepted)
             rejected = collections.Counter(self.rejected)
+            dropped = collections.Counter(self.dropped)
             notes = collections.Counter(self.notes)
             outputs = dict(self.outputs)
             errors = dict(self.estimator_errors)
@@ -867,11 +958,10 @@ class Daemon:
 
         inputs = {}
         for kind in zio.INPUT_KEYS:
-            n_rej = sum(n for (k, _), n in rejected.items() if k == kind)
             inputs[kind] = {
                 "received": received[kind],
                 "accepted": accepted[kind],
-                "rejected": n_rej,
+                "rejected": dropped[kind],
                 "rate_hz": round((received[kind] - mark_counts[kind]) / dt, 3),
             }
         calibration = None
@@ -947,6 +1037,8 @@ class Daemon:
     def restore_state(self) -> bool:
         """Restore from the state file if there is one; True when restored."""
         path = self.state_file
+        if path is not None:
+            self._remove_stale_temporaries(path)
         if path is None or not path.exists():
             return False
         try:
@@ -978,6 +1070,20 @@ class Daemon:
                  time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(float(doc.get("saved_at", 0)))), path)
         self.restored = True
         return True
+
+    @staticmethod
+    def _remove_stale_temporaries(path: Path) -> None:
+        """Remove the temporaries a killed daemon left beside its state file (``atomic_write_text``'s)."""
+        try:
+            stale = list(path.parent.glob(f".{glob.escape(path.name)}.*.tmp"))
+        except OSError:
+            return
+        for tmp in stale:
+            try:
+                tmp.unlink()
+                log.info("removed %s, left by a daemon that was killed while saving", tmp)
+            except OSError:
+                pass
 
     def watch_worker(self) -> None:
         """Restart the worker if it ever died (it should not)."""

@@ -12,6 +12,11 @@ reason                      meaning (kept / dropped)
 ``nan``                     a NaN or inf component (dropped; for joints only
                             the affected joints are dropped)
 ``bad_stamp``               a negative or non-finite header stamp (dropped)
+``out_of_range``            a finite number no robot can mean: a position or
+                            plane offset beyond ``MAX_POSITION``, a joint
+                            beyond ``MAX_JOINT`` (dropped; for joints only
+                            the affected joints are dropped): such values
+                            overflow the products downstream
 ``zero_quaternion``         a quaternion of (near) zero length (dropped)
 ``quaternion_not_unit``     | |q| - 1 | beyond ``quaternion_tolerance`` (dropped)
 ``quaternion_normalised``   | |q| - 1 | within the tolerance but above 1e-6:
@@ -61,6 +66,11 @@ MIN_JUMP_TRANSLATION = 0.02
 MIN_JUMP_ROTATION = 0.02
 # A jump step is also this many times longer than the device's last normal step.
 JUMP_FACTOR = 3.0
+# Beyond these a finite value is damage, not a measurement: 10,000 km [m] for positions
+# and plane offsets (any map or odometry frame on Earth), 1e9 for joints [rad, m]
+# (a wheel's continuous joint counts radians for ever: 1e9 rad is 100,000 km driven).
+MAX_POSITION = 1e7
+MAX_JOINT = 1e9
 
 # StreamOrder.check verdicts.
 OK = "ok"
@@ -106,6 +116,9 @@ def check_pose(value: PoseValue, topic: str, report: InputReport, config: Valida
         return None
     if not (_all_finite(t) and _all_finite(q)):
         report.add(topic, stamp, "nan", f"position {t}, orientation xyzw {q}")
+        return None
+    if abs(t[0]) > MAX_POSITION or abs(t[1]) > MAX_POSITION or abs(t[2]) > MAX_POSITION:
+        report.add(topic, stamp, "out_of_range", f"position {t} [m]: beyond +-{MAX_POSITION:g} m")
         return None
     norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     if norm < 1e-9:
@@ -155,6 +168,7 @@ def check_joints(
         report.add(topic, stamp, "empty_joint_state", "no joints in the message")
         return None
     bad_nan: list[str] = []
+    bad_range: list[str] = []
     unknown: list[str] = []
     seen: set[str] = set()
     duplicate: list[str] = []
@@ -168,6 +182,8 @@ def check_joints(
             unknown.append(name)
         elif not math.isfinite(positions[i]):
             bad_nan.append(name)
+        elif abs(positions[i]) > MAX_JOINT:
+            bad_range.append(name)
         else:
             keep.append(i)
     if duplicate:
@@ -176,6 +192,8 @@ def check_joints(
         report.add(topic, stamp, "unknown_joint", "not in the robot model: " + ", ".join(unknown))
     if bad_nan:
         report.add(topic, stamp, "nan", "position not finite: " + ", ".join(bad_nan))
+    if bad_range:
+        report.add(topic, stamp, "out_of_range", f"position beyond +-{MAX_JOINT:g}: " + ", ".join(bad_range))
     if not keep:
         return None
     if len(keep) == len(names):
@@ -198,6 +216,9 @@ def check_plane(
     norm = math.sqrt(coef[0] * coef[0] + coef[1] * coef[1] + coef[2] * coef[2])
     if norm < 1e-9:
         report.add(topic, stamp, "zero_normal", f"plane normal ({coef[0]}, {coef[1]}, {coef[2]}) has no direction")
+        return None
+    if not math.isfinite(norm) or abs(coef[3]) > MAX_POSITION * norm:
+        report.add(topic, stamp, "out_of_range", f"plane coefficients {coef}: offset beyond +-{MAX_POSITION:g} m")
         return None
     if abs(norm - 1.0) <= 1e-15:
         return value
