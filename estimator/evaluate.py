@@ -543,6 +543,8 @@ def main(args: argparse.Namespace) -> int:
         trajectories.append((label, path))
     if calibration is not None and not Path(calibration).is_file():
         raise InputError(f"calibration file not found: {calibration}")
+    if args.plot is not None and not args.no_plot and (args.plot.name == "" or args.plot.is_dir()):
+        raise InputError(f"--plot {str(args.plot)!r}: give a PNG file name (or --no-plot)")
     plot = "" if args.no_plot else args.plot
     result = evaluate(folder, calibration=calibration, trajectories=trajectories, plot=plot)
     print(format_summary(result))
