@@ -44,6 +44,7 @@ import factors
 from estimator import poses
 from estimator.calibration_io import PARAMETERS, Calibration
 from estimator.config import Config
+from factors._lie import tangent_basis
 
 # The mount pose from encoders: a few joints of noise `joint_position`, with
 # lever arms of a few decimetres (as estimator.calibrate models it).
@@ -218,7 +219,11 @@ def mount_rate_step(stamp_prev: float, F_prev: np.ndarray | None, stamp: float, 
     if F_prev is None or F is None:
         return 0.0
     dt = max(stamp - stamp_prev, 1e-3)
-    return float(poses.angle_between(F_prev, F)) / dt
+    # poses.angle_between for one pair, in plain floats: trace(Ra^T Rb) = sum of Ra * Rb.
+    a = F_prev[:3, :3].tolist()
+    b = F[:3, :3].tolist()
+    tr = sum(a[j][i] * b[j][i] for i in range(3) for j in range(3))
+    return math.acos(min(1.0, max(-1.0, (tr - 1.0) / 2.0))) / dt
 
 
 # ---------------------------------------------------------------- factors
@@ -451,6 +456,180 @@ def footprint_covariances(
     return 0.5 * (ros + np.swapaxes(ros, 1, 2))
 
 
+# ---------------------------------------------------------------- per frame, one pose (the daemon's answer path)
+#
+# The batch functions above called with N = 1 spend most of their time in numpy's
+# per-call overhead (broadcasting, cross products, norms of 1-row arrays). The
+# daemon answers one pose at a time, so it has a path of its own: the same
+# arithmetic on plain 3x3 / 4x4 / 6x6 arrays and Python floats, with what depends
+# only on X (``mount_covariance``) or only on the floor (``FloorTerms``) computed
+# once per estimate or per plane. ``footprint_one`` equals ``correct_footprints``
+# + ``footprint_covariances`` to rounding (tests/test_online.py checks 1e-9).
+
+
+def mount_covariance(mount_T_device: np.ndarray, extrinsic_covariance: np.ndarray, noise: GraphNoise) -> np.ndarray:
+    """``Ad(X) (Sigma_X + Sigma_device) Ad(X)^T`` (6, 6): X's and the device's noise in the mount tangent.
+
+    ``Ad(F X) = Ad(F) Ad(X)``, so ``footprint_covariances``'s ``Ad(F X) S Ad(F X)^T``
+    is ``Ad(F) mount_covariance Ad(F)^T``: the X part is computed once per estimate.
+    """
+    Ad = adjoint_batch(np.asarray(mount_T_device, dtype=float)[None])[0]
+    S = np.asarray(extrinsic_covariance, dtype=float) + noise.device_covariance()
+    return Ad @ S @ Ad.T
+
+
+@dataclass(frozen=True)
+class FloorTerms:
+    """What the per-pose path needs of one floor plane (``FloorTerms.of``; None for an unusable plane).
+
+    Attributes:
+        plane: (4,) the plane as given.
+        n: (3,) unit normal; d: offset for the unit normal [m].
+        n_tuple: ``n`` as floats.
+        H: (3, 6) the floor-contact rows in ROS order [height along n; tilt about b1, b2]
+            (``footprint_covariances``'s basis).
+        Ht: (6, 3) ``H.T``, contiguous.
+        flip: (3, 3) the half turn ``min_rotation_batch`` uses for an upside-down footprint.
+        R_noise: (3, 3) ``diag(noise.floor**2)``.
+    """
+
+    plane: np.ndarray
+    n: np.ndarray
+    d: float
+    n_tuple: tuple[float, float, float]
+    H: np.ndarray
+    Ht: np.ndarray
+    flip: np.ndarray
+    R_noise: np.ndarray
+
+    @classmethod
+    def of(cls, plane: np.ndarray | None, noise: GraphNoise) -> FloorTerms | None:
+        """The terms of a plane [a, b, c, d]; None when it is missing, not finite or has no normal
+        (the frames the batch functions leave unaligned and unconditioned)."""
+        if plane is None:
+            return None
+        plane = np.array(plane, dtype=float).reshape(4)
+        norm = float(np.linalg.norm(plane[:3]))
+        if not (np.all(np.isfinite(plane)) and norm > 1e-9):
+            return None
+        n = plane[:3] / norm
+        d = float(plane[3]) / norm
+        helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        b1 = np.cross(n, helper)
+        b1 /= np.linalg.norm(b1)
+        b2 = np.cross(n, b1)
+        H = np.zeros((3, 6))
+        H[0, :3] = n
+        H[1, 3:] = b1
+        H[2, 3:] = b2
+        a = tangent_basis(n)[0]
+        flip = 2.0 * np.outer(a, a) - np.eye(3)
+        return cls(plane, n, d, (float(n[0]), float(n[1]), float(n[2])), H, np.ascontiguousarray(H.T), flip,
+                   np.diag(noise.floor**2))
+
+
+def _inverse_one(T: np.ndarray) -> np.ndarray:
+    out = np.empty((4, 4))
+    Rt = T[:3, :3].T
+    out[:3, :3] = Rt
+    out[:3, 3] = -(Rt @ T[:3, 3])
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
+def footprint_one(
+    map_T_device: np.ndarray,
+    footprint_T_mount: np.ndarray,
+    device_T_mount: np.ndarray,
+    mount_cov: np.ndarray,
+    noise: GraphNoise,
+    floor: FloorTerms | None = None,
+    mount_rate: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One footprint and its ROS covariance: ``correct_footprints`` + ``footprint_covariances`` for N = 1.
+
+    Args:
+        map_T_device: (4, 4).
+        footprint_T_mount: (4, 4) kinematics.
+        device_T_mount: (4, 4) ``X^-1``.
+        mount_cov: (6, 6) ``mount_covariance(X, Sigma_X, noise)``.
+        noise: the graph noise (kinematics, timing).
+        floor: the floor's terms: align to it and condition on it; None: neither.
+        mount_rate: the mount's angular rate [rad/s].
+
+    Returns:
+        (map_T_footprint (4, 4), covariance (6, 6) ROS order, map axes).
+    """
+    map_T_mount = map_T_device @ device_T_mount
+    P = map_T_mount @ _inverse_one(footprint_T_mount)
+    if floor is None:
+        out = P
+    else:
+        # factors.floor._align_core, pivot = the mount origin, projected onto the plane.
+        R_p = P[:3, :3]
+        (z0, z1, z2) = R_p[:, 2].tolist()
+        zn = math.sqrt(z0 * z0 + z1 * z1 + z2 * z2)
+        z0, z1, z2 = z0 / zn, z1 / zn, z2 / zn
+        n0, n1, n2 = floor.n_tuple
+        v0, v1, v2 = z1 * n2 - z2 * n1, z2 * n0 - z0 * n2, z0 * n1 - z1 * n0
+        c = z0 * n0 + z1 * n1 + z2 * n2
+        if c < -1.0 + 1e-9:
+            R_a = floor.flip
+        else:
+            k = 1.0 / (1.0 + c)
+            R_a = np.array((
+                (c + v0 * v0 * k, -v2 + v0 * v1 * k, v1 + v0 * v2 * k),
+                (v2 + v1 * v0 * k, c + v1 * v1 * k, -v0 + v1 * v2 * k),
+                (-v1 + v2 * v0 * k, v0 + v2 * v1 * k, c + v2 * v2 * k),
+            ))
+        out = np.empty((4, 4))
+        out[:3, :3] = R_a @ R_p
+        pivot = map_T_mount[:3, 3]
+        p = pivot + R_a @ (P[:3, 3] - pivot)
+        p -= (p @ floor.n + floor.d) * floor.n
+        out[:3, 3] = p
+        out[3] = (0.0, 0.0, 0.0, 1.0)
+    # Covariance: mount tangent [rot; trans] -> footprint tangent (Ad(F)) -> ROS order, map axes (J):
+    # J Ad(F) = [[R [t_F]x R_F, R R_F], [R R_F, 0]].
+    extra = abs(float(mount_rate)) * noise.timing
+    r = noise.robot
+    S = mount_cov.copy()
+    S.flat[::7] += r * r if extra == 0.0 else _kin_variances(r, extra, extra * TIMING_LEVER)  # the diagonal
+    R_F = footprint_T_mount[:3, :3]
+    (t0, t1, t2) = footprint_T_mount[:3, 3].tolist()
+    K_F = np.array(((0.0, -t2, t1), (t2, 0.0, -t0), (-t1, t0, 0.0)))
+    R = out[:3, :3]
+    G = R @ R_F
+    T = np.zeros((6, 6))
+    T[:3, :3] = R @ (K_F @ R_F)
+    T[:3, 3:] = G
+    T[3:, :3] = G
+    ros = T @ S @ T.T
+    if floor is not None:
+        PHt = ros @ floor.Ht
+        Sm = floor.H @ PHt + floor.R_noise
+        ros = ros - PHt @ _inverse_sym3(Sm) @ PHt.T
+    return out, 0.5 * (ros + ros.T)
+
+
+def _inverse_sym3(S: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric positive definite 3x3 (adjugate over determinant; a few flops, no LAPACK call)."""
+    (a, b, c), (_, d, e), (_, _, f) = S.tolist()
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    det = a * A + b * B + c * C
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    return np.array(((A, B, C), (B, D, E), (C, E, F))) / det
+
+
+def _kin_variances(robot: np.ndarray, extra: float, lever: float) -> np.ndarray:
+    """(6,) kinematics variances at a timing error ``extra`` [rad] (``footprint_covariances``'s ``kin**2``)."""
+    out = np.empty(6)
+    for i in range(3):
+        out[i] = math.hypot(float(robot[i]), extra) ** 2
+        out[i + 3] = math.hypot(float(robot[i + 3]), lever) ** 2
+    return out
+
+
 def interpolate_extrinsics(
     key_stamps: np.ndarray, key_X: np.ndarray, key_cov: np.ndarray, stamps: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -497,6 +676,7 @@ def tangent_of(X_ref: gtsam.Pose3, X: gtsam.Pose3) -> np.ndarray:
 
 
 __all__ = [
+    "FloorTerms",
     "GraphNoise",
     "Keyframe",
     "KeyframeSelector",
@@ -505,11 +685,13 @@ __all__ = [
     "drift_factor",
     "floor_contact_factor",
     "footprint_covariances",
+    "footprint_one",
     "guess_calibration",
     "horizontal_errors",
     "interpolate_extrinsics",
     "keyframe_factors",
     "motion_factor",
+    "mount_covariance",
     "mount_rate_step",
     "mount_rates",
     "pose_prior",

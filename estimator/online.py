@@ -4,8 +4,12 @@
 
 - the answer path (``on_device_pose``): kinematics at the device stamp, the
   latest estimate of X, the per-frame floor alignment about the mount origin
-  (the paper's R_a, ``graph.correct_footprints``) and the footprint
-  covariance. A few matrix products; it never waits for a solve.
+  (the paper's R_a) and the footprint covariance, through
+  ``graph.footprint_one``: the batch ``graph.correct_footprints`` /
+  ``graph.footprint_covariances`` for one pose, in plain small-matrix math,
+  with what depends only on the estimate (X^-1, X's covariance in mount axes)
+  computed once per estimate and what depends only on the floor once per
+  plane. Some 50 us here; it never waits for a solve.
 - the solve path (``solve``): the keyframes chosen on the answer path (one
   every ``daemon.keyframe_interval`` s) go into an
   ``IncrementalFixedLagSmoother`` (iSAM2) keeping ``daemon.lag`` seconds of
@@ -86,11 +90,13 @@ class _Estimate:
     X: np.ndarray  # (4, 4) mount_T_device
     X_inv: np.ndarray  # (4, 4)
     covariance: np.ndarray  # (6, 6) GTSAM tangent [rot; trans]
+    mount_cov: np.ndarray  # (6, 6) g.mount_covariance: X's and the device's noise in mount axes (answer path)
 
     @classmethod
-    def of(cls, stamp: float, X: np.ndarray, covariance: np.ndarray) -> _Estimate:
+    def of(cls, stamp: float, X: np.ndarray, covariance: np.ndarray, noise: g.GraphNoise) -> _Estimate:
         X = np.asarray(X, dtype=float)
-        return cls(float(stamp), X, poses.inverse(X), g.spd(np.asarray(covariance, dtype=float)))
+        cov = g.spd(np.asarray(covariance, dtype=float))
+        return cls(float(stamp), X, poses.inverse(X), cov, g.mount_covariance(X, cov, noise))
 
     def pose3(self) -> gtsam.Pose3:
         return gtsam.Pose3(self.X)
@@ -132,7 +138,7 @@ class OnlineEstimator(PassThroughEstimator):
             calibration = g.guess_calibration(config, self.mount_frame)
         self.prior = calibration
         self._prior_X = np.asarray(calibration.mount_T_device.matrix(), dtype=float)
-        self._estimate = _Estimate.of(math.nan, self._prior_X, g.prior_covariance(calibration))
+        self._estimate = _Estimate.of(math.nan, self._prior_X, g.prior_covariance(calibration), self.noise)
         self._config_floor = (
             None if config.floor is None else np.array([*config.floor.normal, config.floor.offset], dtype=float)
         )
@@ -143,6 +149,10 @@ class OnlineEstimator(PassThroughEstimator):
         self._segment = 0
         self._odom_buffer: collections.deque[tuple[float, np.ndarray]] = collections.deque()
         self._prev_frame: tuple[float, np.ndarray] | None = None
+        # Answer-path caches: the floor's terms per plane, the estimate last checked for a change.
+        self._floor_src: object = None
+        self._floor_cached: tuple[np.ndarray | None, g.FloorTerms | None] = (None, None)
+        self._checked_est: _Estimate | None = None
         # Solver state (solve path only, under _solve_lock).
         self._solve_lock = threading.Lock()
         self._smoother: gtsam.IncrementalFixedLagSmoother | None = None
@@ -232,9 +242,19 @@ class OnlineEstimator(PassThroughEstimator):
 
     def floor_plane(self) -> np.ndarray | None:
         """The floor in map, (4,) [a, b, c, d] with a unit normal, or None."""
-        if self._config_floor is not None:
-            return self._config_floor
-        return None if self._floor is None else np.asarray(self._floor, dtype=float)
+        return self._floor_terms()[0]
+
+    def _floor_terms(self) -> tuple[np.ndarray | None, g.FloorTerms | None]:
+        """The floor (as ``floor_plane``) and its answer-path terms, recomputed only when the plane changes.
+
+        ``on_floor`` and ``restore`` replace ``self._floor`` (never mutate it): its identity is the cache key.
+        """
+        src = self._config_floor if self._config_floor is not None else self._floor
+        if src is not self._floor_src:
+            plane = None if src is None else np.asarray(src, dtype=float)
+            self._floor_cached = (plane, g.FloorTerms.of(plane, self.noise))
+            self._floor_src = src
+        return self._floor_cached
 
     def on_device_pose(self, pose: DevicePose) -> FootprintEstimate:
         """The corrected footprint at the pose's stamp, from the latest estimate (no solve here)."""
@@ -247,7 +267,7 @@ class OnlineEstimator(PassThroughEstimator):
         if self._prev_frame is not None and stamp > self._prev_frame[0]:
             rate = g.mount_rate_step(self._prev_frame[0], self._prev_frame[1], stamp, F)
         self._prev_frame = (stamp, F)
-        floor = self.floor_plane()
+        floor, terms = self._floor_terms()
         if self._selector.offer(stamp, self._segment):
             kf = g.Keyframe(stamp, map_T_device.copy(), self.odom_at(stamp) @ F, F, floor, self._segment, rate)
             if len(self._pending) == self._pending.maxlen:
@@ -259,15 +279,20 @@ class OnlineEstimator(PassThroughEstimator):
         self.answered += 1
         self._last_stamp = stamp
         self._frame = pose.frame_id or self._frame
-        T, cov = self.footprint(map_T_device, F, floor, est, rate)
-        changed = self._calibration_changed(est.X)
+        T, cov = g.footprint_one(map_T_device, F, est.X_inv, est.mount_cov, self.noise,
+                                 terms if self.adjust else None, rate)
+        changed = self._calibration_changed(est)
         return FootprintEstimate(stamp, self._frame, T, cov, changed)
 
     def footprint(
         self, map_T_device: np.ndarray, footprint_T_mount: np.ndarray, floor: np.ndarray | None,
         est: _Estimate | None = None, mount_rate: float = 0.0,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """One footprint and its ROS covariance from an estimate (default: the latest)."""
+        """One footprint and its ROS covariance from an estimate (default: the latest).
+
+        The batch functions (``graph.correct_footprints``, ``graph.footprint_covariances``)
+        with N = 1: the reference that the answer path (``graph.footprint_one``) equals.
+        """
         est = est or self._estimate
         D = map_T_device[None]
         F = footprint_T_mount[None]
@@ -278,10 +303,14 @@ class OnlineEstimator(PassThroughEstimator):
                                       np.array([mount_rate]))
         return out[0], cov[0]
 
-    def _calibration_changed(self, X: np.ndarray) -> bool:
-        d = poses.inverse(self._published_X) @ X
+    def _calibration_changed(self, est: _Estimate) -> bool:
+        """True once per noticeable move of X since the last /calibration (checked once per estimate)."""
+        if est is self._checked_est:
+            return False  # checked already: a change was reported then, or there was none
+        self._checked_est = est
+        d = poses.inverse(self._published_X) @ est.X
         if float(poses.angle_between(np.eye(4), d)) > CHANGED_ROTATION or np.linalg.norm(d[:3, 3]) > CHANGED_TRANSLATION:
-            self._published_X = X
+            self._published_X = est.X
             return True
         return False
 
@@ -356,7 +385,7 @@ class OnlineEstimator(PassThroughEstimator):
             raise ValueError("runaway estimate: X jumped in one keyframe")
         if np.min(np.linalg.eigvalsh(0.5 * (cov + cov.T))) <= 0.0:
             raise ValueError("covariance not positive definite")
-        return _Estimate.of(stamp, X, cov)
+        return _Estimate.of(stamp, X, cov, self.noise)
 
     def _start(self, kf: g.Keyframe, est: _Estimate) -> bool:
         """A fresh smoother whose first keyframe has the estimate (or calibration) as its prior."""
@@ -542,7 +571,7 @@ class OnlineEstimator(PassThroughEstimator):
                 return
         stamp = state.get("stamp")
         with self._solve_lock:
-            self._estimate = _Estimate.of(math.nan if stamp is None else float(stamp), X, cov)
+            self._estimate = _Estimate.of(math.nan if stamp is None else float(stamp), X, cov, self.noise)
             self._prior_X = prior_X
             self._published_X = X
             self._smoother = None

@@ -13,6 +13,7 @@ SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 # Small arguments per script (a few seconds each); what each must print.
 SMALL = {
     "bench_calibration": (["--runs", "1", "--duration", "8"], r"Error ratio to slamcal"),
+    "bench_daemon": (["--duration", "60", "--poses", "40", "--rate", "30"], r"bare hop p50 \d.*last / first wall \d"),
     "bench_smooth": (["--duration", "30", "--repeat", "1"], r"ratio: Eq\. 5 alone / smoothing throughput = \d"),
 }
 

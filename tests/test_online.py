@@ -376,3 +376,122 @@ def test_odometry_is_interpolated_at_the_device_stamp(swing):
     assert mid[:3, 3] == pytest.approx([0.25, 0.0, 0.0])
     assert math.degrees(float(poses.angle_between(np.eye(4), mid))) == pytest.approx(math.degrees(0.1))
     assert np.array_equal(est.odom_at(12.0), T1) and np.array_equal(est.odom_at(9.0), np.eye(4))
+
+
+# ------------------------------------------------------------------ the answer path (one pose at a time)
+
+
+def _random_pose(rng, rot=1.0, trans=1.0) -> np.ndarray:
+    return gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * rot), rng.normal(size=3) * trans).matrix()
+
+
+def _batch_footprint(D, F, X, cov, noise, floor, rate):
+    pred, map_T_mount = g.predict_footprints(D[None], X, F[None])
+    out = g.correct_footprints(pred, map_T_mount, floor) if floor is not None else pred
+    return out[0], g.footprint_covariances(out, X, F[None], cov, noise, floor, np.array([rate]))[0]
+
+
+def test_the_single_pose_path_equals_the_batch_functions():
+    """graph.footprint_one (cached X and floor terms, plain small-matrix math) = the batch functions, N = 1."""
+    rng = np.random.default_rng(7)
+    noise = g.GraphNoise.from_config(Config())
+    planes = [None, np.array([0.0, 0.0, 1.0, -0.1]), np.array([0.02, 0.98, -0.01, 0.3]) * 2.5,
+              np.array([1.0, -2.0, 0.5, 1.0]), np.array([0.0, 0.0, 0.0, 1.0]), np.array([np.nan, 0.0, 1.0, 0.0])]
+    for trial in range(300):
+        D, X, F = _random_pose(rng), _random_pose(rng, 1.0, 0.1), _random_pose(rng, 0.3, 0.5)
+        A = rng.normal(size=(6, 6)) * 10.0 ** rng.uniform(-4, -2)
+        cov = A @ A.T + 1e-10 * np.eye(6)
+        rate = [0.0, 0.4, 3.0][trial % 3]
+        plane = planes[trial % len(planes)]
+        T_ref, C_ref = _batch_footprint(D, F, X, cov, noise, plane, rate)
+        terms = g.FloorTerms.of(plane, noise)
+        T, C = g.footprint_one(D, F, poses.inverse(X), g.mount_covariance(X, cov, noise), noise, terms, rate)
+        assert np.allclose(T, T_ref, rtol=0, atol=1e-9), trial
+        assert np.allclose(C, C_ref, rtol=1e-9, atol=1e-9 * np.abs(C_ref).max()), trial
+        assert np.array_equal(C, C.T)
+    # An upside-down prediction: the half turn of min_rotation_batch.
+    noise_X = np.diag([1e-4] * 6)
+    flipped = np.diag([1.0, -1.0, -1.0, 1.0])
+    flipped[:3, 3] = [0.3, 0.1, 1.2]
+    plane = np.array([0.0, 0.0, 1.0, 0.0])
+    T_ref, C_ref = _batch_footprint(flipped, np.eye(4), np.eye(4), noise_X, noise, plane, 0.0)
+    T, C = g.footprint_one(flipped, np.eye(4), np.eye(4), g.mount_covariance(np.eye(4), noise_X, noise), noise,
+                           g.FloorTerms.of(plane, noise), 0.0)
+    assert np.allclose(T, T_ref, atol=1e-9) and np.allclose(C, C_ref, rtol=1e-9, atol=1e-15)
+    assert T[2, 2] == pytest.approx(1.0)
+
+
+def test_unusable_planes_have_no_floor_terms():
+    noise = g.GraphNoise.from_config(Config())
+    assert g.FloorTerms.of(None, noise) is None
+    assert g.FloorTerms.of(np.array([0.0, 0.0, 0.0, 1.0]), noise) is None
+    assert g.FloorTerms.of(np.array([0.0, np.inf, 1.0, 0.0]), noise) is None
+    t = g.FloorTerms.of(np.array([0.0, 0.0, 2.0, -1.0]), noise)
+    assert t.n == pytest.approx([0, 0, 1]) and t.d == pytest.approx(-0.5)
+
+
+def test_mount_rate_step_equals_the_batch_rates():
+    rng = np.random.default_rng(3)
+    stamps = np.cumsum(rng.uniform(0.01, 0.05, 100))
+    F = np.stack([_random_pose(rng, 0.05, 0.1) for _ in range(100)])
+    batch = g.mount_rates(stamps, F)
+    step = [0.0] + [g.mount_rate_step(stamps[i - 1], F[i - 1], stamps[i], F[i]) for i in range(1, 100)]
+    assert np.allclose(step, batch, rtol=1e-9, atol=1e-9)
+    assert g.mount_rate_step(0.0, None, 1.0, F[0]) == 0.0
+
+
+def test_every_answer_of_a_session_equals_the_batch_reference(swing):
+    """On a real session (floor changing, keyframes solving between poses): on_device_pose = footprint()."""
+    cal = read_calibration(swing.folder / "calibration_supplied.yaml")
+    s = swing.samples.select(np.arange(len(swing.samples)) < 400)
+    for adjust in (True, False):
+        est = OnlineEstimator(swing.config, cal, background=False, adjust=adjust)
+        names = tuple(s.joint_names)
+        worst_T = worst_C = 0.0
+        plane = None
+        for k in range(len(s)):
+            stamp = float(s.stamps[k])
+            est.on_joints(dm.JointSample(stamp, names, s.joint_positions[k]))
+            if s.floor is not None and k % 30 == 0:  # a new plane now and then, alternately tilted
+                tilt = np.array([0.02, -0.01, 0.0, 0.01]) if k % 60 == 0 else np.zeros(4)
+                plane = s.floor[k] + tilt
+                est.on_floor(dm.FloorSample(stamp, plane))
+            prev = est._prev_frame
+            answer = est.on_device_pose(dm.DevicePose(stamp, "map", s.map_T_device[k]))
+            F = est._prev_frame[1]
+            rate = 0.0 if prev is None else g.mount_rate_step(prev[0], prev[1], stamp, F)
+            T_ref, C_ref = est.footprint(s.map_T_device[k], F, plane, mount_rate=rate)
+            worst_T = max(worst_T, float(np.abs(answer.map_T_footprint - T_ref).max()))
+            worst_C = max(worst_C, float(np.abs(answer.covariance_ros - C_ref).max() / np.abs(C_ref).max()))
+            est.solve()
+        assert est.keyframes > 20 and s.floor is not None
+        assert worst_T < 1e-9 and worst_C < 1e-9, (adjust, worst_T, worst_C)
+
+
+def test_the_calibration_change_is_reported_once_per_move(swing):
+    cal = read_calibration(swing.folder / "calibration_supplied.yaml")
+    est = OnlineEstimator(swing.config, cal, background=False)
+    D = np.eye(4)
+    assert not est.on_device_pose(dm.DevicePose(1.0, "map", D)).calibration_changed
+    moved = est._estimate.X.copy()
+    moved[:3, 3] += [0.01, 0.0, 0.0]
+    est._estimate = online._Estimate.of(2.0, moved, est._estimate.covariance, est.noise)
+    flags = [est.on_device_pose(dm.DevicePose(1.0 + 0.1 * i, "map", D)).calibration_changed for i in range(1, 4)]
+    assert flags == [True, False, False]
+    est._estimate = online._Estimate.of(3.0, moved, est._estimate.covariance, est.noise)  # a new, unmoved estimate
+    assert not est.on_device_pose(dm.DevicePose(2.0, "map", D)).calibration_changed
+
+
+def test_the_single_pose_path_is_leaner_than_the_batch_functions():
+    """Best-of-repeats timings (robust to a loaded machine); measured here about 8x."""
+    import timeit
+
+    rng = np.random.default_rng(0)
+    noise = g.GraphNoise.from_config(Config())
+    D, X, F = _random_pose(rng), _random_pose(rng, 1.0, 0.1), _random_pose(rng, 0.3, 0.5)
+    cov = np.diag(np.full(6, 1e-4))
+    plane = np.array([0.0, 0.0, 1.0, 0.0])
+    terms, X_inv, mc = g.FloorTerms.of(plane, noise), poses.inverse(X), g.mount_covariance(X, cov, noise)
+    fast = min(timeit.repeat(lambda: g.footprint_one(D, F, X_inv, mc, noise, terms, 0.5), number=200, repeat=7))
+    batch = min(timeit.repeat(lambda: _batch_footprint(D, F, X, cov, noise, plane, 0.5), number=200, repeat=7))
+    assert batch / fast > 3.0, f"fast path {1e6 * fast / 200:.0f} us, batch {1e6 * batch / 200:.0f} us"

@@ -1,0 +1,442 @@
+"""Daemon benchmark: answer latency beside a bare Zenoh hop, solver cost over an hour, resident memory.
+
+On the shipped simulator (Pepper, ``drift``: ordinary work while the strap
+slips), with ``slamcal run``'s machinery (``estimator.daemon.run_daemon``,
+online estimator) in this process on real Zenoh over loopback, measured in
+one run:
+
+(a) **Latency**: a peer publishes a device pose and waits for its footprint
+    (p50, p99, max), beside a bare Zenoh hop measured alternately with it: the
+    same peer publishes the same device-pose bytes to an echo peer, whose
+    callback publishes a payload of the footprint's size straight back. Poses
+    go out at ``--pace`` Hz with the session's joint states and odometry
+    between them (the floor once first), so the estimator takes keyframes and
+    solves in the background as it does in use. Ratio: daemon / bare hop.
+(b) **Solver cost** over ``--duration`` s (an hour by default) of 30 Hz
+    input: the session replayed into the daemon at ``--rate`` x real time,
+    every stream (``--via daemon``, the default), or fed to ``OnlineEstimator``
+    directly through ``estimator.online.run_online`` (``--via estimator``:
+    no Zenoh, solves inline). Per keyframe update (factors + iSAM2 + reading
+    the estimate; wall and solver-thread CPU time) and per device pose answer
+    (``on_device_pose``), the last ten minutes of session time against the
+    first ten (ratio). Wall times through the daemon include waiting for the
+    GIL behind the worker and the replay; the CPU column does not.
+(c) **Resident memory** (``VmRSS``) before (b), after its first ten minutes
+    and at its end.
+
+Both peers and the daemon share this process (and its GIL): the bare hop
+pays the same, so the ratio is what the daemon adds.
+
+Usage: python scripts/bench_daemon.py [--duration 3600] [--via daemon|estimator] [--rate 20]
+       [--poses 600] [--pace 30] [--seed 0] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import queue
+import socket
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from estimator import daemon as dm
+from estimator import messages as msgs
+from estimator import poses
+from estimator import zenoh_io as zio
+from estimator import zenoh_tools as zt
+from estimator.calibration_io import Calibration, read_calibration
+from estimator.config import Config
+from estimator.online import OnlineEstimator, run_online
+from estimator.session import read_session
+from estimator.simulate import SimOptions, simulate
+
+WINDOW = 600.0  # s of session time compared at each end of (b)
+WARMUP = 20  # round trips of (a) not counted (routes and caches settle)
+
+
+def rss_mb() -> float:
+    """Resident set size of this process [MB] (``/proc/self/status`` VmRSS; the peak from ``resource`` elsewhere)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def session_folder(out: Path, seed: int, duration: float) -> tuple[Path, bool]:
+    """A Pepper ``drift`` session of ``duration`` s (simulated once, reused from ``out``)."""
+    folder = out / f"pepper-drift-{seed}-{duration:g}s"
+    reused = (folder / "session").exists()
+    if not reused:
+        simulate("pepper", "drift", seed, folder, SimOptions(duration=duration))
+    return folder, reused
+
+
+def loopback(config: Config, status_period: float = 0.5) -> Config:
+    """The session's config on loopback only (no multicast), with a quicker status."""
+    return dataclasses.replace(
+        config,
+        zenoh=dataclasses.replace(config.zenoh, multicast_scouting=False, connect=(), listen=()),
+        daemon=dataclasses.replace(config.daemon, status_period=status_period),
+    )
+
+
+class TimedEstimator(OnlineEstimator):
+    """``OnlineEstimator`` that logs each keyframe update and each answer into preallocated arrays.
+
+    ``marks``: session stamps at which to read the resident memory (once each,
+    on the solve path).
+    """
+
+    def __init__(self, config: Config, calibration: Calibration | None, capacity: int, keyframes: int,
+                 marks: tuple[float, ...] = (), background: bool = True) -> None:
+        self.answer_log = np.full((capacity, 3), np.nan)  # (stamp, wall s, thread CPU s)
+        self.update_log = np.full((keyframes, 3), np.nan)  # (stamp, wall s, thread CPU s)
+        self.n_answers = 0
+        self.n_updates = 0
+        self.marks = {float(m): None for m in marks}
+        super().__init__(config, calibration, background=background)
+
+    def on_device_pose(self, pose: dm.DevicePose) -> dm.FootprintEstimate:
+        t0, c0 = time.perf_counter(), time.thread_time()
+        answer = super().on_device_pose(pose)
+        i = self.n_answers
+        if i < len(self.answer_log):
+            self.answer_log[i] = (pose.stamp, time.perf_counter() - t0, time.thread_time() - c0)
+            self.n_answers = i + 1
+        return answer
+
+    def _add_keyframe(self, kf: Any) -> None:
+        t0, c0 = time.perf_counter(), time.thread_time()
+        super()._add_keyframe(kf)
+        i = self.n_updates
+        if i < len(self.update_log):
+            self.update_log[i] = (kf.stamp, time.perf_counter() - t0, time.thread_time() - c0)
+            self.n_updates = i + 1
+        for m, v in self.marks.items():
+            if v is None and kf.stamp >= m:
+                self.marks[m] = rss_mb()
+
+
+class DaemonRun:
+    """``run_daemon`` on a free loopback port in a thread (``with``: up on entry, stopped on exit)."""
+
+    def __init__(self, config: Config, estimator: Any) -> None:
+        self.config = config
+        self.estimator = estimator
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.keys = zio.Keys(config.daemon.prefix)
+        self._stop = threading.Event()
+        self._ready = threading.Event()
+        self.box: dict[str, Any] = {}
+        self._thread = threading.Thread(target=self._target, name="bench-daemon", daemon=True)
+
+    def _target(self) -> None:
+        try:
+            self.box["report"] = dm.run_daemon(self.config, listen=[self.endpoint], state_file="",
+                                               stop_event=self._stop, ready=self._ready, estimator=self.estimator)
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller
+            self.box["error"] = exc
+            self._ready.set()
+
+    def __enter__(self) -> DaemonRun:
+        self._thread.start()
+        if not self._ready.wait(20) or "error" in self.box:
+            raise RuntimeError(f"the daemon did not come up: {self.box.get('error')}")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(20)
+        if "error" in self.box:
+            raise self.box["error"]
+
+    @property
+    def report(self) -> dm.DaemonReport:
+        return self.box["report"]
+
+
+def _wait_matching(publishers: list[Any], timeout: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not all(p.matching_status.matching for p in publishers):
+        if time.monotonic() > deadline:
+            raise RuntimeError("bench_daemon: no subscriber matched the benchmark's publishers")
+        time.sleep(0.01)
+
+
+def _percentiles(ms: np.ndarray) -> tuple[float, float, float]:
+    return float(np.percentile(ms, 50)), float(np.percentile(ms, 99)), float(ms.max())
+
+
+# ------------------------------------------------------------------ (a) latency
+
+
+def measure_latency(folder: Path, poses_n: int, pace: float) -> dict[str, Any]:
+    """Round trips pose -> footprint (the daemon) and ping -> pong (an echo peer), alternately."""
+    config = loopback(Config.from_yaml(folder / "config.yaml"))
+    calibration = read_calibration(folder / "truth" / "extrinsic.yaml")
+    samples = read_session(folder / "session", config)
+    n = min(len(samples), poses_n + WARMUP)
+    t, q = poses.to_tq(samples.map_T_device[:n])
+    pose_bytes = [msgs.encode_pose_stamped(float(samples.stamps[k]), samples.map_frame, t[k], q[k]) for k in range(n)]
+    names = list(samples.joint_names)
+    joint_bytes = [msgs.encode_joint_state(float(samples.stamps[k]), names, samples.joint_positions[k])
+                   for k in range(n)]
+    odom_bytes: list[bytes] = []
+    if samples.odom_T_footprint is not None:
+        to, qo = poses.to_tq(samples.odom_T_footprint[:n])
+        odom_bytes = [msgs.encode_odometry(float(samples.stamps[k]), "odom", config.robot.footprint_frame, to[k], qo[k])
+                      for k in range(n)]
+    floor = None if samples.floor is None else msgs.encode_plane(samples.floor[0])
+    # The echo's reply: a footprint message, as big as the daemon's.
+    reply = msgs.encode_pose_with_covariance(1.0, samples.map_frame, t[0], q[0], np.eye(6) * 1e-4)
+
+    estimator = OnlineEstimator(config, calibration)
+    echo_ep = f"tcp/127.0.0.1:{free_port()}"
+    with DaemonRun(config, estimator) as run:
+        echo = zio.open_session(config.zenoh, listen=[echo_ep])
+        client = zio.open_session(config.zenoh, connect=[run.endpoint, echo_ep])
+        entities: list[Any] = []
+        try:
+            enc = zio.cdr_encoding(msgs.POSE_WITH_COVARIANCE)
+            pong_pub = echo.declare_publisher("bench/echo/pong", encoding=enc,
+                                              congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+            entities.append(pong_pub)
+            entities.append(echo.declare_subscriber("bench/echo/ping", lambda s: pong_pub.put(reply)))
+            pongs: queue.SimpleQueue[float] = queue.SimpleQueue()
+            footprints: queue.SimpleQueue[float] = queue.SimpleQueue()
+            entities.append(client.declare_subscriber("bench/echo/pong", lambda s: pongs.put(time.perf_counter())))
+            entities.append(client.declare_subscriber(run.keys.footprint_pose,
+                                                      lambda s: footprints.put(time.perf_counter())))
+            ping = client.declare_publisher("bench/echo/ping", encoding=zio.cdr_encoding(msgs.POSE_STAMPED))
+            pubs = {k: client.declare_publisher(run.keys.key(k), encoding=zio.cdr_encoding(zio.KEY_TYPES[k]))
+                    for k in zio.INPUT_KEYS}
+            entities += [ping, *pubs.values()]
+            _wait_matching([ping, *pubs.values()])
+            if floor is not None:
+                pubs[zio.FLOOR].put(floor)
+            time.sleep(0.2)  # the floor is in before the first pose
+            bare, daemon = [], []
+            period = 1.0 / pace if pace > 0 else 0.0
+
+            def robot_side(k: int) -> None:
+                if k < n:
+                    pubs[zio.JOINT_STATES].put(joint_bytes[k])
+                    if odom_bytes:
+                        pubs[zio.ODOM].put(odom_bytes[k])
+
+            robot_side(0)
+            time.sleep(0.05)
+            next_tick = time.perf_counter()
+            for k in range(n):
+                # Alternate which goes first; the next pose's joints and odometry go out after both,
+                # so that the daemon takes them in while this loop waits for its tick.
+                order = ("bare", "daemon") if k % 2 == 0 else ("daemon", "bare")
+                for which in order:
+                    sent = time.perf_counter()
+                    if which == "bare":
+                        ping.put(pose_bytes[k])
+                        bare.append(pongs.get(timeout=5.0) - sent)
+                    else:
+                        pubs[zio.DEVICE_POSE].put(pose_bytes[k])
+                        daemon.append(footprints.get(timeout=5.0) - sent)
+                robot_side(k + 1)
+                if period:
+                    next_tick += period
+                    delay = next_tick - time.perf_counter()
+                    if delay > 0:
+                        time.sleep(delay)
+        finally:
+            zio.close_quietly(*entities, client, echo)
+    status = run.report.last_status
+    return {
+        "n": n - WARMUP if n > WARMUP else n,
+        "bare_ms": np.asarray(bare[WARMUP:] if n > WARMUP else bare) * 1e3,
+        "daemon_ms": np.asarray(daemon[WARMUP:] if n > WARMUP else daemon) * 1e3,
+        "in_daemon": status.get("latency_ms", {}),
+        "keyframes": estimator.keyframes,
+        "payloads": (len(pose_bytes[0]), len(reply)),
+    }
+
+
+# ------------------------------------------------------------------ (b) solver cost
+
+
+def run_hour(folder: Path, via: str, rate: float, window: float) -> dict[str, Any]:
+    """The long session through the daemon (replayed) or straight into the estimator; logs and memory."""
+    config = loopback(Config.from_yaml(folder / "config.yaml"))
+    calibration = read_calibration(folder / "truth" / "extrinsic.yaml")
+    info: dict[str, Any] = {"via": via}
+    samples = read_session(folder / "session", config) if via == "estimator" else None
+    if samples is not None:
+        t_first, t_last, n_poses = float(samples.stamps[0]), float(samples.stamps[-1]), len(samples)
+    else:
+        from estimator.simulate import load_truth
+
+        stamps = load_truth(folder).stamps
+        t_first, t_last, n_poses = float(stamps[0]), float(stamps[-1]), len(stamps)
+    duration = t_last - t_first
+    n_kf = int(duration / config.daemon.keyframe_interval) + 100
+    est = TimedEstimator(config, calibration, n_poses + 100, n_kf, marks=(t_first + window,),
+                         background=(via == "daemon"))
+    info["rss_start"] = rss_mb()
+    t0 = time.perf_counter()
+    if samples is not None:
+        run_online(samples, config, calibration, estimator=est)
+        info["wall"] = time.perf_counter() - t0
+        info["answered"] = est.n_answers
+    else:
+        with DaemonRun(config, est) as run:
+            zs = zio.open_session(config.zenoh, connect=[run.endpoint])
+            got = [0]
+            sub = zs.declare_subscriber(run.keys.footprint_pose, lambda s: got.__setitem__(0, got[0] + 1))
+            try:
+                result = zt.replay(folder / "session", run.keys, rate, zs, wait_subscribers=10.0)
+                published = result.counts.get(zio.DEVICE_POSE, 0)
+                seen, quiet = -1, time.monotonic()
+                while got[0] < published and time.monotonic() - quiet < 5.0:
+                    if got[0] != seen:
+                        seen, quiet = got[0], time.monotonic()
+                    time.sleep(0.05)
+                info["wall"] = time.perf_counter() - t0
+                info["replay_s"] = result.duration
+            finally:
+                zio.close_quietly(sub, zs)
+            est.close()  # the solver thread (run_daemon closes it too)
+        status = run.report.last_status
+        info["answered"] = got[0]
+        info["published"] = published
+        info["rejected"] = status.get("rejected", {})
+        info["queue_full"] = sum(v.get("queue_full", 0) for v in info["rejected"].values())
+        info["in_daemon"] = status.get("latency_ms", {})
+    info["rss_end"] = rss_mb()
+    info["rss_mid"] = est.marks[t_first + window]
+    info["duration"] = duration
+    info["poses"] = n_poses
+    info["answers"] = est.answer_log[: est.n_answers]
+    info["updates"] = est.update_log[: est.n_updates]
+    info["t_first"], info["t_last"] = t_first, t_last
+    info["solver_failures"] = est.solver_failures
+    info["rebuilds"] = est.rebuilds
+    info["dropped_keyframes"] = est.dropped_keyframes
+    info["factor_slots"] = None if est._smoother is None else int(est._smoother.getFactors().size())
+    return info
+
+
+def _window_stats(log: np.ndarray, lo: float, hi: float, column: int) -> np.ndarray:
+    sel = (log[:, 0] >= lo) & (log[:, 0] < hi)
+    return log[sel, column]
+
+
+def _ratio(a: float, b: float) -> float:
+    return a / b if b > 0 else math.nan
+
+
+# ------------------------------------------------------------------ main
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark and print figures and ratios."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=3600.0, help="session length of (b) [s] (default one hour)")
+    parser.add_argument("--via", choices=("daemon", "estimator"), default="daemon",
+                        help="(b): replay into the daemon over Zenoh, or run_online straight into the estimator")
+    parser.add_argument("--rate", type=float, default=20.0, help="(b) --via daemon: replay speed [x real time]")
+    parser.add_argument("--poses", type=int, default=600, help="(a): round trips measured (after %d warm-up)" % WARMUP)
+    parser.add_argument("--pace", type=float, default=30.0, help="(a): device poses per second (0: back to back)")
+    parser.add_argument("--seed", type=int, default=0, help="simulator seed")
+    parser.add_argument("--out", type=Path, default=None, help="folder for the sessions (default: a temp folder)")
+    args = parser.parse_args(argv)
+    out = args.out or Path(tempfile.mkdtemp(prefix="slamcal-bench-daemon-"))
+    rss_process = rss_mb()
+
+    # (a)
+    short = max(20.0, (args.poses + WARMUP) / 30.0 + 5.0)
+    lat_folder, _ = session_folder(out, args.seed, short)
+    lat = measure_latency(lat_folder, args.poses, args.pace)
+    b50, b99, bmax = _percentiles(lat["bare_ms"])
+    d50, d99, dmax = _percentiles(lat["daemon_ms"])
+    ind = lat["in_daemon"]
+    print(f"(a) latency, {lat['n']} round trips at {args.pace:g} Hz (joint states and odometry streaming, "
+          f"online estimator, {lat['keyframes']} keyframes solved meanwhile), payloads {lat['payloads'][0]} B out, "
+          f"{lat['payloads'][1]} B back:")
+    print(f"    {'path':<46} {'p50 [ms]':>9} {'p99 [ms]':>9} {'max [ms]':>9}")
+    print(f"    {'bare Zenoh hop (publish -> echo -> back)':<46} {b50:>9.3f} {b99:>9.3f} {bmax:>9.3f}")
+    print(f"    {'daemon (device pose -> footprint)':<46} {d50:>9.3f} {d99:>9.3f} {dmax:>9.3f}")
+    if ind.get("p50") is not None:
+        print(f"    {'inside the daemon (status latency_ms)':<46} {ind['p50']:>9.3f} {ind['p99']:>9.3f} "
+              f"{ind['max']:>9.3f}")
+    lat_p50, lat_p99 = _ratio(d50, b50), _ratio(d99, b99)
+    print(f"    ratio daemon / bare hop: p50 {lat_p50:.2f}x, p99 {lat_p99:.2f}x "
+          f"(the daemon adds {d50 - b50:.3f} ms at p50)")
+
+    # (b)
+    folder, reused = session_folder(out, args.seed, args.duration)
+    window = min(WINDOW, args.duration / 3.0)
+    info = run_hour(folder, args.via, args.rate, window)
+    duration = info["duration"]
+    if args.via == "daemon":
+        how = (f"replayed into the daemon over Zenoh at {args.rate:g}x (achieved "
+               f"{duration / max(info['replay_s'], 1e-9):.1f}x; {info['answered']} / {info['published']} poses "
+               f"answered, {info['queue_full']} queue_full rejections, rejected {info['rejected'] or '{}'})")
+    else:
+        how = (f"fed to OnlineEstimator through estimator.online.run_online (no Zenoh), "
+               f"{duration / max(info['wall'], 1e-9):.0f}x real time")
+    print(f"(b) solver cost over {duration:.0f} s of 30 Hz input ({info['poses']} poses, {len(info['updates'])} "
+          f"keyframe updates; session {'reused' if reused else 'simulated'}): {how}")
+    lo = (info["t_first"], info["t_first"] + window)
+    hi = (info["t_last"] - window, info["t_last"] + 1.0)
+    print(f"    {'':<14} {'keyframe updates [ms]':>45}   {'answers, on_device_pose [us]':>37}")
+    print(f"    {'':<14} {'n':>6} {'wall mean':>10} {'p50':>7} {'p99':>7} {'max':>7} {'cpu mean':>9}   "
+          f"{'n':>6} {'wall mean':>10} {'p99':>7} {'cpu mean':>9}")
+    stats = {}
+    for name, (a, b) in ((f"first {window:.0f} s", lo), (f"last {window:.0f} s", hi)):
+        wall = _window_stats(info["updates"], a, b, 1) * 1e3
+        cpu = _window_stats(info["updates"], a, b, 2) * 1e3
+        ans = _window_stats(info["answers"], a, b, 1) * 1e6
+        ans_cpu = _window_stats(info["answers"], a, b, 2) * 1e6
+        stats[name[:4]] = (wall, cpu, ans, ans_cpu)
+        print(f"    {name:<14} {len(wall):>6} {wall.mean():>10.3f} {np.percentile(wall, 50):>7.3f} "
+              f"{np.percentile(wall, 99):>7.3f} {wall.max():>7.2f} {cpu.mean():>9.3f}   {len(ans):>6} "
+              f"{ans.mean():>10.1f} {np.percentile(ans, 99):>7.1f} {ans_cpu.mean():>9.1f}")
+    (w0, c0, a0, ac0), (w1, c1, a1, ac1) = stats["firs"], stats["last"]
+    upd_ratio = _ratio(w1.mean(), w0.mean())
+    print(f"    ratio last / first: update wall mean {upd_ratio:.2f}, p99 "
+          f"{_ratio(np.percentile(w1, 99), np.percentile(w0, 99)):.2f}, cpu mean {_ratio(c1.mean(), c0.mean()):.2f}; "
+          f"answer wall mean {_ratio(a1.mean(), a0.mean()):.2f}, cpu mean {_ratio(ac1.mean(), ac0.mean()):.2f}")
+    allw = info["updates"][:, 1] * 1e3
+    print(f"    whole run: update mean {allw.mean():.3f} ms, max {allw.max():.1f} ms "
+          f"(includes the smoother's compactions: {info['rebuilds']} rebuilds, {info['solver_failures']} failures, "
+          f"{info['dropped_keyframes']} keyframes dropped); factor slots at the end {info['factor_slots']}")
+
+    # (c)
+    r0, r_mid, r1 = info["rss_start"], info["rss_mid"], info["rss_end"]
+    mid = f"{r_mid:.1f} MB" if r_mid is not None else "n/a"
+    growth = f"{r1 - r_mid:+.1f} MB" if r_mid is not None else "n/a"
+    print(f"(c) resident memory (VmRSS): process start {rss_process:.1f} MB; (b) start {r0:.1f} MB, after its first "
+          f"{window:.0f} s {mid}, end {r1:.1f} MB: end / start {_ratio(r1, r0):.3f}, end - after first window {growth}")
+    print(f"ratios: latency daemon / bare hop p50 {lat_p50:.2f}x p99 {lat_p99:.2f}x; solver update last / first "
+          f"wall {upd_ratio:.2f} cpu {_ratio(c1.mean(), c0.mean()):.2f}; memory end / start {_ratio(r1, r0):.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
