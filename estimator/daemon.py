@@ -89,6 +89,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import glob
 import json
 import logging
@@ -383,6 +384,14 @@ class PassThroughEstimator:
             self.X_cov = np.diag([0.1**2] * 3 + [0.1**2] * 3)
             self.source = "identity"
         self._X_inv = poses.inverse(self.X)
+        # Robot stamps onto the device clock (CONTRACT: device - robot = time_offset); a joint state
+        # stamped u shows the joints of device time u + time_offset - joint_latency. From calib.yaml
+        # when it has them, else the config's time section.
+        self.time_offset = float(config.time.offset)
+        self.joint_latency = float(config.time.joint_latency)
+        if calibration is not None and "time_offset" in calibration.extra:
+            self.time_offset = float(calibration.extra.get("time_offset") or 0.0)
+            self.joint_latency = float(calibration.extra.get("joint_latency") or 0.0)
         n = config.noise
         self._device_cov = np.diag([n.device_translation**2] * 3 + [n.device_rotation**2] * 3)
         self._joints: collections.deque[tuple[float, dict[str, float]]] = collections.deque(maxlen=1000)
@@ -401,6 +410,9 @@ class PassThroughEstimator:
         """Buffer joint positions (a clock reset empties the buffer; the latest values stay held)."""
         if joints.event == CLOCK_RESET_EVENT:
             self._joints.clear()
+        shift = self.time_offset - self.joint_latency
+        if shift:
+            joints = dataclasses.replace(joints, stamp=joints.stamp + shift)
         values = dict(zip(joints.names, (float(v) for v in joints.positions)))
         self._latest.update(values)
         self._last_joint_stamp = joints.stamp
@@ -409,7 +421,9 @@ class PassThroughEstimator:
             self._joints.popleft()
 
     def on_odom(self, odom: OdomSample) -> None:
-        """Hold the latest odometry (not used by the pass-through)."""
+        """Hold the latest odometry, on the device clock (not used by the pass-through)."""
+        if self.time_offset:
+            odom = dataclasses.replace(odom, stamp=odom.stamp + self.time_offset)
         self._odom = odom
 
     def on_floor(self, floor: FloorSample) -> None:
@@ -467,6 +481,8 @@ class PassThroughEstimator:
             "kind": "pass-through (uncorrected footprint, fixed X)",
             "x_source": self.source,
             "poses": self.poses + self.restored_poses,
+            "time_offset_s": self.time_offset,
+            "joint_latency_s": self.joint_latency,
             "joints_age_s": (None if self._last_joint_stamp is None else self._last_stamp - self._last_joint_stamp),
             "floor": self._floor,
             "residuals": {},

@@ -215,6 +215,7 @@ class OnlineEstimator(PassThroughEstimator):
     def on_odom(self, odom: OdomSample) -> None:
         """Odometry in: ``odom_T_footprint``, buffered like the joints (interpolated at keyframes)."""
         super().on_odom(odom)
+        odom = self._odom  # on the device clock
         buf = self._odom_buffer
         if buf and odom.stamp <= buf[-1][0]:
             buf.clear()  # a clock jump back: start the buffer over
@@ -519,6 +520,8 @@ class OnlineEstimator(PassThroughEstimator):
             "kind": "online (fixed-lag iSAM2, X with drift, per-frame floor alignment)",
             "x_source": self.source,
             "poses": self.poses + self.restored_poses,
+            "time_offset_s": self.time_offset,
+            "joint_latency_s": self.joint_latency,
             "keyframes": self.keyframes,
             "pending_keyframes": len(self._pending),
             "dropped_keyframes": self.dropped_keyframes,

@@ -179,3 +179,19 @@ def test_sigterm_and_restart_resume_as_accurate(simulated, tmp_path: Path) -> No
     before = math.sqrt(np.mean(errors[0][-300:] ** 2))
     after = math.sqrt(np.mean(errors[1][:300] ** 2))
     assert after < max(1.5 * before, before + 0.005), (before, after)
+
+
+def test_the_daemon_puts_robot_stamps_on_the_device_clock(simulated, tmp_path: Path) -> None:
+    """Issue 7: with calib.yaml's time_offset the daemon's footprints are right on unsynchronised clocks."""
+    from estimator.calibrate import calibrate_session
+    from estimator.calibration_io import write_calibration
+
+    folder = simulated("rover", "rover", 4, clock_offset=-35.0)
+    config = _config(folder)
+    result = calibrate_session(folder / "session", config, RobotModel(config.robot))
+    assert result.calibration.extra["time_offset"] == pytest.approx(35.0, abs=2e-3)
+    calib = write_calibration(result.calibration, tmp_path / "calib.yaml")
+    stamps, T, status = _replay_into_daemon(folder, config, calib, tmp_path, rate=10.0)
+    assert status["health"]["time_offset_s"] == pytest.approx(35.0, abs=2e-3)
+    error = _horizontal(folder, stamps, T)
+    assert np.median(error) < 0.01, np.median(error)
