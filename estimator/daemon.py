@@ -327,19 +327,6 @@ def _X_matrix(calibration: Calibration) -> np.ndarray:
     return np.asarray(calibration.mount_T_device.matrix(), dtype=float)
 
 
-def _tq(T: np.ndarray) -> dict[str, list[float]]:
-    t, q = poses.to_tq(T)
-    return {"translation": [float(v) for v in t], "rotation_xyzw": [float(v) for v in q]}
-
-
-def _from_tq_dict(d: dict[str, Any]) -> np.ndarray:
-    t = np.asarray(d["translation"], dtype=float).reshape(3)
-    q = np.asarray(d["rotation_xyzw"], dtype=float).reshape(4)
-    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(q))) or abs(np.linalg.norm(q) - 1.0) > 1e-3:
-        raise ValueError("translation / rotation_xyzw not finite or not a unit quaternion")
-    return poses.from_tq(t, q / np.linalg.norm(q))
-
-
 class PassThroughEstimator:
     """The uncorrected footprint: ``map_T_footprint = map_T_device * X^-1 * footprint_T_mount(q)^-1``.
 
@@ -492,7 +479,7 @@ class PassThroughEstimator:
     def state(self) -> dict[str, Any]:
         """X, its covariance, counts, the latest joints and floor."""
         return {
-            "mount_T_device": _tq(self.X),
+            "mount_T_device": poses.to_tq_dict(self.X),
             "covariance": [[float(v) for v in row] for row in self.X_cov],
             "x_source": self.source,
             "poses": self.poses + self.restored_poses,
@@ -506,7 +493,7 @@ class PassThroughEstimator:
         """Resume from ``state()``'s output; all or nothing (raises on a malformed state)."""
         X, cov, source = self.X, self.X_cov, self.source
         if not self._explicit:  # a calib.yaml given now wins over a saved X
-            X = _from_tq_dict(state["mount_T_device"])
+            X = poses.from_tq_dict(state["mount_T_device"])
             cov = np.asarray(state["covariance"], dtype=float).reshape(6, 6)
             if not np.all(np.isfinite(cov)):
                 raise ValueError("covariance not finite")

@@ -543,9 +543,9 @@ class OnlineEstimator(PassThroughEstimator):
         return {
             "format": STATE_FORMAT,
             "stamp": float(est.stamp) if math.isfinite(est.stamp) else None,
-            "mount_T_device": _tq(est.X),
+            "mount_T_device": poses.to_tq_dict(est.X),
             "covariance": [[float(v) for v in row] for row in est.covariance],  # GTSAM tangent [rot; trans]
-            "prior_mount_T_device": _tq(self._prior_X),
+            "prior_mount_T_device": poses.to_tq_dict(self._prior_X),
             "drift": [float(v) for v in self.drift()],
             "x_source": self.source,
             "keyframes": self.keyframes,
@@ -561,11 +561,11 @@ class OnlineEstimator(PassThroughEstimator):
         """Resume from ``state()``'s output. Raises ValueError (refused) for another format or bad numbers."""
         if int(state.get("format", -1)) != STATE_FORMAT:
             raise ValueError(f"state format {state.get('format')!r}, expected {STATE_FORMAT}")
-        X = _from_tq(state["mount_T_device"])
+        X = poses.from_tq_dict(state["mount_T_device"])
         cov = np.asarray(state["covariance"], dtype=float).reshape(6, 6)
         if not np.all(np.isfinite(cov)) or np.min(np.linalg.eigvalsh(0.5 * (cov + cov.T))) <= 0.0:
             raise ValueError("covariance not finite or not positive definite")
-        prior_X = _from_tq(state["prior_mount_T_device"])
+        prior_X = poses.from_tq_dict(state["prior_mount_T_device"])
         if self._explicit:
             d = poses.inverse(prior_X) @ self._prior_X
             if float(poses.angle_between(np.eye(4), d)) > 1e-6 or np.linalg.norm(d[:3, 3]) > 1e-6:
@@ -591,19 +591,6 @@ class OnlineEstimator(PassThroughEstimator):
         self._latest = {str(k): float(v) for k, v in joints.items() if self.robot.has_joint(str(k))}
         floor = state.get("floor")
         self._floor = None if floor is None else [float(v) for v in floor]
-
-
-def _tq(T: np.ndarray) -> dict[str, list[float]]:
-    t, q = poses.to_tq(np.asarray(T, dtype=float))
-    return {"translation": [float(v) for v in t], "rotation_xyzw": [float(v) for v in q]}
-
-
-def _from_tq(d: dict[str, Any]) -> np.ndarray:
-    t = np.asarray(d["translation"], dtype=float).reshape(3)
-    q = np.asarray(d["rotation_xyzw"], dtype=float).reshape(4)
-    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(q))) or abs(np.linalg.norm(q) - 1.0) > 1e-3:
-        raise ValueError("translation / rotation_xyzw not finite or not a unit quaternion")
-    return poses.from_tq(t, q / np.linalg.norm(q))
 
 
 def run_online(

@@ -36,6 +36,21 @@ def to_tq(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (t[0], q[0]) if single else (t, q)
 
 
+def to_tq_dict(T: np.ndarray) -> dict[str, list[float]]:
+    """A transform as plain YAML data: ``{translation: [3], rotation_xyzw: [4]}`` (state files)."""
+    t, q = to_tq(np.asarray(T, dtype=float))
+    return {"translation": [float(v) for v in t], "rotation_xyzw": [float(v) for v in q]}
+
+
+def from_tq_dict(d: dict) -> np.ndarray:
+    """The inverse of ``to_tq_dict``; ValueError on non-finite values or a non-unit quaternion."""
+    t = np.asarray(d["translation"], dtype=float).reshape(3)
+    q = np.asarray(d["rotation_xyzw"], dtype=float).reshape(4)
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(q))) or abs(np.linalg.norm(q) - 1.0) > 1e-3:
+        raise ValueError("translation / rotation_xyzw not finite or not a unit quaternion")
+    return from_tq(t, q / np.linalg.norm(q))
+
+
 def inverse(T: np.ndarray) -> np.ndarray:
     """Inverse of one (4, 4) or a batch (N, 4, 4) of rigid transforms."""
     T = np.asarray(T, dtype=float)
