@@ -784,7 +784,7 @@ def main(args: argparse.Namespace) -> int:
             print(f"  ({note})")
     cal = result.calibration
     X = cal.mount_T_device
-    print(f"motion pairs: " + ", ".join(f"{k} {v['count']}" for k, v in result.pairs.summary().items()))
+    print("motion pairs: " + ", ".join(f"{k} {v['count']}" for k, v in result.pairs.summary().items()))
     print(f"X = mount_T_device: translation {np.round(X.translation(), 5).tolist()} m, "
           f"rotation vector {np.round(gtsam.Rot3.Logmap(X.rotation()), 5).tolist()} rad")
     print("std: " + ", ".join(f"{p} {s:.2e}" for p, s in cal.std.items()))

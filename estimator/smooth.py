@@ -48,7 +48,6 @@ from estimator.errors import ConfigError, SessionError
 from estimator.kinematics import RobotModel
 from estimator.progress import ProgressBar, ProgressFn
 from estimator.samples import Samples
-from estimator.session import read_session
 from estimator.trajectories import write_tum
 
 log = logging.getLogger(__name__)

@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
-from pathlib import Path
 
 import gtsam
 import numpy as np
@@ -29,32 +27,8 @@ from estimator.calibration_io import Calibration, read_calibration
 from estimator.config import Config
 from estimator.online import OnlineEstimator, run_online
 from estimator.samples import Samples
-from estimator.session import read_session
-from estimator.simulate import load_truth
 
-DRIFT_DURATION = 180.0
-
-
-@dataclass
-class Loaded:
-    """A simulated session read back, with its truth at the sample stamps."""
-
-    folder: Path
-    config: Config
-    samples: Samples
-    truth_footprint: np.ndarray  # (N, 4, 4)
-    truth_X: np.ndarray  # (N, 4, 4)
-    floor: np.ndarray  # (4,) the true floor
-
-
-def load(folder: Path) -> Loaded:
-    config = Config.from_yaml(folder / "config.yaml")
-    samples = read_session(folder / "session", config)
-    truth = load_truth(folder)
-    idx = np.searchsorted(truth.stamps, samples.stamps)
-    assert np.allclose(truth.stamps[idx], samples.stamps, atol=1e-6)
-    floor = np.asarray(truth.scenario["floor_coef"], dtype=float)
-    return Loaded(folder, config, samples, truth.map_T_footprint[idx], truth.mount_T_device[idx], floor)
+from tests.loaded import DRIFT_DURATION, Loaded, load  # noqa: E402 - shared with the other test module
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -18,36 +17,12 @@ from estimator import messages as msgs
 from estimator import smooth as sm
 from estimator.kinematics import RobotModel
 from estimator.calibration_io import Calibration, read_calibration
-from estimator.config import Config
 from estimator.errors import ConfigError, SessionError, SlamcalError
 from estimator.online import run_online
 from estimator.samples import Samples
-from estimator.session import read_session
 from estimator.simulate import load_truth
 
-DRIFT_DURATION = 180.0
-
-
-@dataclass
-class Loaded:
-    """A simulated session read back, with its truth at the sample stamps (as in test_online.py)."""
-
-    folder: Path
-    config: Config
-    samples: Samples
-    truth_footprint: np.ndarray  # (N, 4, 4)
-    truth_X: np.ndarray  # (N, 4, 4)
-    floor: np.ndarray  # (4,) the true floor
-
-
-def load(folder: Path) -> Loaded:
-    config = Config.from_yaml(folder / "config.yaml")
-    samples = read_session(folder / "session", config)
-    truth = load_truth(folder)
-    idx = np.searchsorted(truth.stamps, samples.stamps)
-    assert np.allclose(truth.stamps[idx], samples.stamps, atol=1e-6)
-    floor = np.asarray(truth.scenario["floor_coef"], dtype=float)
-    return Loaded(folder, config, samples, truth.map_T_footprint[idx], truth.mount_T_device[idx], floor)
+from tests.loaded import DRIFT_DURATION, Loaded, load  # noqa: E402 - shared with the other test module
 
 
 def uncorrected(s: Loaded, calibration: Calibration) -> np.ndarray:

@@ -22,7 +22,7 @@ from estimator.calibrate import calibrate_session
 from estimator.calibration_io import read_calibration
 from estimator.config import Config, TimeConfig
 from estimator.errors import SessionError
-from estimator.session import align, read_session, read_streams
+from estimator.session import read_session, read_streams
 from estimator.simulate import load_truth
 from estimator.timesync import (
     Timing,
