@@ -537,29 +537,34 @@ def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, s
     infl_dev = np.zeros((n_samples, dim, 6))
     infl_rob = np.zeros((n_samples, dim, 6))
     H_motion = np.zeros((dim, dim))
-    chi2 = 0.0
-    expected = 0.0
-    rot_res, tra_res = [], []
+    totals = {"chi2": 0.0, "expected": 0.0}
+    rot_res: list[float] = []
+    tra_res: list[float] = []
     whitened: list[float] = []
-    eye6 = np.eye(6)
-    for p in use_pairs:
-        A = poses.to_pose3(pairs.A[p])
-        B = poses.to_pose3(pairs.B[p])
-        cov = _pair_covariance(A, B, s_dev, s_rob, X, config)
-        W = np.linalg.inv(cov)
-        Hl: list = []
-        e = factors.handeye_error(A, B, X, X, Hl)
-        J = np.zeros((6, dim))
-        J[:, :6] = Hl[0] + Hl[1]
+
+    def add_motion(e: np.ndarray, J: np.ndarray, W: np.ndarray) -> np.ndarray:
+        """Add one motion residual (Huber-weighted) to the information; its weighted J^T W."""
+        nonlocal H_motion
         m2 = float(e @ W @ e)
         whitened.append(math.sqrt(m2))
         w = _huber_weight(math.sqrt(m2), k_huber)
         JW = w * J.T @ W
         H_motion += JW @ J
-        chi2 += w * m2
-        expected += w * 6.0
-        rot_res.append(np.linalg.norm(e[:3]))
-        tra_res.append(np.linalg.norm(e[3:]))
+        totals["chi2"] += w * m2
+        totals["expected"] += w * 6.0
+        rot_res.append(float(np.linalg.norm(e[:3])))
+        tra_res.append(float(np.linalg.norm(e[3:])))
+        return JW
+
+    for p in use_pairs:
+        A = poses.to_pose3(pairs.A[p])
+        B = poses.to_pose3(pairs.B[p])
+        W = np.linalg.inv(_pair_covariance(A, B, s_dev, s_rob, X, config))
+        Hl: list = []
+        e = factors.handeye_error(A, B, X, X, Hl)
+        J = np.zeros((6, dim))
+        J[:, :6] = Hl[0] + Hl[1]
+        JW = add_motion(e, J, W)
         i, j = pairs.i[p], pairs.j[p]
         infl_dev[j] -= JW
         infl_dev[i] += JW @ B.inverse().AdjointMap()
@@ -573,17 +578,10 @@ def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, s
         J = np.zeros((6, dim))
         J[:, :6] = Hl[1]
         J[:, 6 + 6 * s: 12 + 6 * s] = Hl[0]
-        m2 = float(e @ W_world @ e)
-        whitened.append(math.sqrt(m2))
-        w = _huber_weight(math.sqrt(m2), k_huber)
-        JW = w * J.T @ W_world
-        H_motion += JW @ J
-        chi2 += w * m2
-        expected += w * 6.0
-        rot_res.append(np.linalg.norm(e[:3]))
-        tra_res.append(np.linalg.norm(e[3:]))
-        infl_dev[k] -= JW @ eye6
+        JW = add_motion(e, J, W_world)
+        infl_dev[k] -= JW
         infl_rob[k] += JW @ Ad_Xinv
+    chi2, expected = totals["chi2"], totals["expected"]
     H_floor = np.zeros((dim, dim))
     # The floor's own error (the plane as the device maps it) is shared by every
     # sample that uses the same plane message: accumulate per plane, then square.
