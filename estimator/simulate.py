@@ -61,6 +61,7 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from estimator import poses
+from estimator.trajectories import read_tum
 from estimator.bagio import SessionWriter
 from estimator.config import Config
 from estimator.errors import ConfigError, InputError, SessionError
@@ -601,14 +602,6 @@ def _write_tum(path: Path, stamps_ns: np.ndarray, T: np.ndarray) -> None:
         for s, tt, qq in zip(stamps_ns, t, q)
     ]
     path.write_text("\n".join(lines) + "\n")
-
-
-def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Stamps (N,) [s] and poses (N, 4, 4) from a TUM file (``stamp tx ty tz qx qy qz qw``)."""
-    rows = np.loadtxt(path, ndmin=2, comments="#")
-    if rows.shape[1] != 8:
-        raise InputError(f"{path}: expected 8 columns (stamp tx ty tz qx qy qz qw), got {rows.shape[1]}")
-    return rows[:, 0], poses.from_tq(rows[:, 1:4], rows[:, 4:8])
 
 
 def load_truth(out: str | Path) -> Truth:
