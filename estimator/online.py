@@ -335,7 +335,7 @@ class OnlineEstimator(PassThroughEstimator):
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(0.01)
+        params.setRelinearizeThreshold(0.05)
         params.relinearizeSkip = 1
         return gtsam.IncrementalFixedLagSmoother(self.lag, params)
 
