@@ -158,7 +158,7 @@ def test_sigterm_and_restart_resume_as_accurate(simulated, tmp_path: Path) -> No
         try:
             client = _connect(proc, port, keys)
             try:
-                result = zt.replay(part, keys, 20.0, client.session, wait_subscribers=5.0)
+                result = zt.replay(part, keys, 10.0, client.session, wait_subscribers=5.0)
                 answers = [client.footprint(timeout=10.0)[1] for _ in range(result.counts["device/pose"])]
             finally:
                 client.close()
