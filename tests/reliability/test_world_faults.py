@@ -323,7 +323,10 @@ def test_slamcal_run_killed_with_sigkill_restarts_from_its_state(rover_config, s
                     lambda s: s["inputs"]["joint_states"]["received"] >= 1, timeout=10))
                 stamps = _stream(client, scene, t, 20, prime=first_joint)
                 got = _answers(client, stamps)
-                status = client.status_where(lambda s: s["state_saves"] >= 1, timeout=10)
+                # A save that holds these answers: statuses queue up, so first one that counts
+                # the 20 answers, then one whose save counter moved on after it.
+                after = client.status_where(lambda s: s["outputs"].get("footprint/pose", 0) >= 20, timeout=10)
+                status = client.status_where(lambda s: s["state_saves"] > after["state_saves"], timeout=10)
                 # Keep it busy, then kill it at a random moment (state saves every 0.2 s).
                 more = _stream(client, scene, t + 1.0, int(rng.uniform(3, 30)))
             finally:
