@@ -50,7 +50,7 @@ validation:                    # checks at the input boundary (sessions and Zeno
   jump_speed: 3.0              # m/s: faster device motion is a SLAM relocalization jump
   jump_angular_speed: 10.0     # rad/s: likewise for rotation
 
-time:                          # clock offset and joint-state latency (estimator/timesync.py)
+time:                          # clock offset and joint-state latency (estimator/timing/timesync.py)
   estimate: true               # calibrate searches both (written to calib.yaml); false: the two values below as given
   offset: 0.0                  # s, device clock minus robot clock (a robot stamp u is device time u + offset);
                                #   used until calibrated, and kept when the motion cannot tell
@@ -59,7 +59,7 @@ time:                          # clock offset and joint-state latency (estimator
   max_joint_latency: 1.0       # s: with no base motion to tell them apart, a larger joint shift is a clock offset
   max_std: 0.02                # s: an estimate less certain than this is not used (the values above stay)
   min_correlation: 0.3         # normalised correlation of rotation speeds below this: no evidence, nothing changed
-  online: true                 # the daemon re-estimates offset and latency as they drift (estimator/online_timing.py)
+  online: true                 # the daemon re-estimates offset and latency as they drift (estimator/timing/online.py)
   online_window: 30.0          # s of recent motion per online refinement
   online_interval: 10.0        # s (device time) between online refinements
   offset_walk: 0.0001          # s/sqrt(s): how fast the clock offset may wander (random walk; 1e-4: 6 ms in an hour)

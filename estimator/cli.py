@@ -16,16 +16,16 @@ from estimator.errors import SlamcalError
 
 # (command, module, one-line help)
 COMMANDS = [
-    ("demo", "estimator.demo", "the whole system on a simulated Pepper, in one command"),
-    ("simulate", "estimator.simulate", "write a synthetic session with its ground truth"),
-    ("calibrate", "estimator.calibrate", "offline motion-based calibration of X = mount_T_device"),
-    ("smooth", "estimator.smooth", "offline smoothing: the corrected footprint trajectory in map"),
-    ("evaluate", "estimator.evaluate", "footprint and calibration errors of a simulated session"),
-    ("run", "estimator.daemon", "the online estimator daemon over Zenoh"),
-    ("replay", "estimator.zenoh_tools", "publish a session over Zenoh with its timing"),
-    ("record", "estimator.zenoh_tools", "write what is on the slamcal keys to rosbag2 MCAP"),
-    ("echo", "estimator.zenoh_tools", "print decoded messages on a Zenoh key"),
-    ("import", "estimator.trajectories", "two plain trajectories (TUM or CSV) into a session"),
+    ("demo", "estimator.sim.demo", "the whole system on a simulated Pepper, in one command"),
+    ("simulate", "estimator.sim.simulate", "write a synthetic session with its ground truth"),
+    ("calibrate", "estimator.solve.calibrate", "offline motion-based calibration of X = mount_T_device"),
+    ("smooth", "estimator.solve.smooth", "offline smoothing: the corrected footprint trajectory in map"),
+    ("evaluate", "estimator.sim.evaluate", "footprint and calibration errors of a simulated session"),
+    ("run", "estimator.wire.run", "the online estimator daemon over Zenoh"),
+    ("replay", "estimator.wire.tools", "publish a session over Zenoh with its timing"),
+    ("record", "estimator.wire.tools", "write what is on the slamcal keys to rosbag2 MCAP"),
+    ("echo", "estimator.wire.tools", "print decoded messages on a Zenoh key"),
+    ("import", "estimator.timing.importing", "two plain trajectories (TUM or CSV) into a session"),
 ]
 
 

@@ -17,6 +17,7 @@ from typing import Any
 
 import yaml
 
+from estimator.core.plain import to_plain
 from estimator.errors import ConfigError
 
 
@@ -93,7 +94,7 @@ class CalibrationConfig:
 
 @dataclass(frozen=True)
 class TimeConfig:
-    """Clock offset and joint-state latency (estimator.timesync).
+    """Clock offset and joint-state latency (estimator.timing.timesync).
 
     Signs: ``offset`` is device clock minus robot clock (calib.yaml's
     ``time_offset``): a robot stamp u is device time u + offset. A joint state
@@ -218,25 +219,13 @@ class Config:
 
     def to_dict(self) -> dict[str, Any]:
         """The config as plain YAML-ready data (paths as strings, tuples as lists)."""
-        out = _plain(self)
+        out = to_plain(self)
         out.pop("source", None)
         return out
 
 
 def _first_line(exc: Exception) -> str:
     return " ".join(str(exc).split())[:200]
-
-
-def _plain(value: Any) -> Any:
-    if dataclasses.is_dataclass(value):
-        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, (tuple, list)):
-        return [_plain(v) for v in value]
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, Path):
-        return str(value)
-    return value
 
 
 def _build(cls: type, data: dict, where: str, prefix: str) -> Any:

@@ -26,12 +26,12 @@ import gtsam
 import numpy as np
 import yaml
 
-from estimator import poses
-from estimator.calibrate import calibrate, keyframes
+from estimator.core import poses
+from estimator.solve.calibrate import calibrate, keyframes
 from estimator.config import Config
-from estimator.kinematics import RobotModel
-from estimator.session import read_session
-from estimator.simulate import simulate
+from estimator.core.kinematics import RobotModel
+from estimator.io.session import read_session
+from estimator.sim.simulate import simulate
 
 OPENCV_METHODS = ("TSAI", "PARK", "HORAUD", "ANDREFF", "DANIILIDIS")
 
@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     for robot, scenario in cases:
         for seed in range(args.runs):
             options = {} if args.duration is None else {"duration": args.duration}
-            from estimator.simulate import SimOptions
+            from estimator.sim.simulate import SimOptions
 
             folder = simulate(robot, scenario, seed, out / f"{robot}-{scenario}-{seed}", SimOptions(**options))
             config = Config.from_yaml(folder / "config.yaml")

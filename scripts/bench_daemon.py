@@ -1,7 +1,7 @@
 """Daemon benchmark: answer latency beside a bare Zenoh hop, solver cost over an hour, resident memory.
 
 On the shipped simulator (Pepper, ``drift``: ordinary work while the strap
-slips), with ``slamcal run``'s machinery (``estimator.daemon.run_daemon``,
+slips), with ``slamcal run``'s machinery (``estimator.wire.daemon.run_daemon``,
 online estimator) in this process on real Zenoh over loopback, measured in
 one run:
 
@@ -15,7 +15,7 @@ one run:
 (b) **Solver cost** over ``--duration`` s (an hour by default) of 30 Hz
     input: the session replayed into the daemon at ``--rate`` x real time,
     every stream (``--via daemon``, the default), or fed to ``OnlineEstimator``
-    directly through ``estimator.online.run_online`` (``--via estimator``:
+    directly through ``estimator.solve.online.run_online`` (``--via estimator``:
     no Zenoh, solves inline). Per keyframe update (factors + iSAM2 + reading
     the estimate; wall and solver-thread CPU time) and per device pose answer
     (``on_device_pose``), the last ten minutes of session time against the
@@ -37,7 +37,6 @@ import argparse
 import dataclasses
 import math
 import queue
-import socket
 import tempfile
 import threading
 import time
@@ -47,16 +46,18 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from estimator import daemon as dm
-from estimator import messages as msgs
-from estimator import poses
-from estimator import zenoh_io as zio
-from estimator import zenoh_tools as zt
-from estimator.calibration_io import Calibration, read_calibration
+from estimator.wire import daemon as dm
+from estimator.core.interface import DevicePose, FootprintEstimate
+from estimator.io import messages as msgs
+from estimator.core import poses
+from estimator.wire import zenoh_io as zio
+from estimator.wire import tools as zt
+from estimator.core.calibration import Calibration
+from estimator.io.calibfile import read_calibration
 from estimator.config import Config
-from estimator.online import OnlineEstimator, run_online
-from estimator.session import read_session
-from estimator.simulate import SimOptions, simulate
+from estimator.solve.online import OnlineEstimator, run_online
+from estimator.io.session import read_session
+from estimator.sim.simulate import SimOptions, simulate
 
 WINDOW = 600.0  # s of session time compared at each end of (b)
 WARMUP = 20  # round trips of (a) not counted (routes and caches settle)
@@ -73,12 +74,6 @@ def rss_mb() -> float:
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def session_folder(out: Path, seed: int, duration: float) -> tuple[Path, bool]:
@@ -115,7 +110,7 @@ class TimedEstimator(OnlineEstimator):
         self.marks = {float(m): None for m in marks}
         super().__init__(config, calibration, background=background)
 
-    def on_device_pose(self, pose: dm.DevicePose) -> dm.FootprintEstimate:
+    def on_device_pose(self, pose: DevicePose) -> FootprintEstimate:
         t0, c0 = time.perf_counter(), time.thread_time()
         answer = super().on_device_pose(pose)
         i = self.n_answers
@@ -142,7 +137,7 @@ class DaemonRun:
     def __init__(self, config: Config, estimator: Any) -> None:
         self.config = config
         self.estimator = estimator
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.endpoint = f"tcp/127.0.0.1:{zio.free_port()}"
         self.keys = zio.Keys(config.daemon.prefix)
         self._stop = threading.Event()
         self._ready = threading.Event()
@@ -151,8 +146,8 @@ class DaemonRun:
 
     def _target(self) -> None:
         try:
-            self.box["report"] = dm.run_daemon(self.config, listen=[self.endpoint], state_file="",
-                                               stop_event=self._stop, ready=self._ready, estimator=self.estimator)
+            self.box["report"] = dm.run_daemon(self.config, self.estimator, listen=[self.endpoint], state_file="",
+                                               stop_event=self._stop, ready=self._ready)
         except BaseException as exc:  # noqa: BLE001 - handed to the caller
             self.box["error"] = exc
             self._ready.set()
@@ -210,7 +205,7 @@ def measure_latency(folder: Path, poses_n: int, pace: float) -> dict[str, Any]:
     reply = msgs.encode_pose_with_covariance(1.0, samples.map_frame, t[0], q[0], np.eye(6) * 1e-4)
 
     estimator = OnlineEstimator(config, calibration)
-    echo_ep = f"tcp/127.0.0.1:{free_port()}"
+    echo_ep = f"tcp/127.0.0.1:{zio.free_port()}"
     with DaemonRun(config, estimator) as run:
         echo = zio.open_session(config.zenoh, listen=[echo_ep])
         client = zio.open_session(config.zenoh, connect=[run.endpoint, echo_ep])
@@ -289,7 +284,7 @@ def run_hour(folder: Path, via: str, rate: float, window: float) -> dict[str, An
     if samples is not None:
         t_first, t_last, n_poses = float(samples.stamps[0]), float(samples.stamps[-1]), len(samples)
     else:
-        from estimator.simulate import load_truth
+        from estimator.sim.simulate import load_truth
 
         stamps = load_truth(folder).stamps
         t_first, t_last, n_poses = float(stamps[0]), float(stamps[-1]), len(stamps)
@@ -398,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
                f"{duration / max(info['replay_s'], 1e-9):.1f}x; {info['answered']} / {info['published']} poses "
                f"answered, {info['queue_full']} queue_full rejections, rejected {info['rejected'] or '{}'})")
     else:
-        how = (f"fed to OnlineEstimator through estimator.online.run_online (no Zenoh), "
+        how = (f"fed to OnlineEstimator through estimator.solve.online.run_online (no Zenoh), "
                f"{duration / max(info['wall'], 1e-9):.0f}x real time")
     print(f"(b) solver cost over {duration:.0f} s of 30 Hz input ({info['poses']} poses, {len(info['updates'])} "
           f"keyframe updates; session {'reused' if reused else 'simulated'}): {how}")

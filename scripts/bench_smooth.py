@@ -3,7 +3,7 @@
 On one simulated session (Pepper, ``drift``: an hour of ordinary work at 30 Hz
 by default, the strap slipping by about 2 degrees), measured in the same run:
 
-- **smoothing** (``estimator.smooth.smooth``): the batch graph over the whole
+- **smoothing** (``estimator.solve.smooth.smooth``): the batch graph over the whole
   session, then the per-frame footprints with X(t), the floor alignment and
   the covariances;
 - **Eq. 5 alone**: the paper's per-frame closed-form adjustment
@@ -33,14 +33,14 @@ from pathlib import Path
 import numpy as np
 
 import factors
-from estimator import graph as g
-from estimator import smooth as sm
-from estimator.calibration_io import read_calibration
+from estimator.solve import graph as g
+from estimator.solve import smooth as sm
+from estimator.io.calibfile import read_calibration
 from estimator.config import Config
-from estimator.evaluate import horizontal_errors
-from estimator.kinematics import RobotModel
-from estimator.session import read_session
-from estimator.simulate import SimOptions, load_truth, simulate
+from estimator.sim.evaluate import horizontal_errors
+from estimator.core.kinematics import RobotModel
+from estimator.io.session import read_session
+from estimator.sim.simulate import SimOptions, load_truth, simulate
 
 GOAL = 100.0  # x real time (issue 5)
 
@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     t_eq5, adjusted = _best(lambda: eq5_alone(predicted, samples.map_T_device, floor), args.repeat)
 
     rows = [
-        ("smoothing (estimator.smooth)", t_smooth, result.map_T_footprint),
+        ("smoothing (estimator.solve.smooth)", t_smooth, result.map_T_footprint),
         ("Eq. 5 alone (align_to_floor_batch)", t_eq5, adjusted),
         ("uncorrected prediction (not counted)", t_pred, predicted),
     ]

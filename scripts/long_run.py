@@ -149,11 +149,11 @@ class LongRunResult:
 
 def serve(config_path: Path, calibration: Path | None, listen: str, state_file: Path, times_path: Path) -> int:
     """Run the daemon until SIGTERM; then write every keyframe update time to ``times_path`` (JSON)."""
-    from estimator import daemon as dm
-    from estimator.calibration_io import read_calibration
+    from estimator.wire import daemon as dm
+    from estimator.io.calibfile import read_calibration
     from estimator.config import Config
-    from estimator.online import OnlineEstimator
-    from estimator.zenoh_tools import install_stop_handlers
+    from estimator.solve.online import OnlineEstimator
+    from estimator.wire.tools import install_stop_handlers
 
     config = Config.from_yaml(config_path)
     cal = read_calibration(calibration) if calibration is not None else None
@@ -195,7 +195,7 @@ def serve(config_path: Path, calibration: Path | None, listen: str, state_file: 
     gc.callbacks.append(on_gc)
     stop = threading.Event()
     install_stop_handlers(stop)
-    report = dm.run_daemon(config, listen=[listen], state_file=state_file, stop_event=stop, estimator=est)
+    report = dm.run_daemon(config, est, listen=[listen], state_file=state_file, stop_event=stop)
     doc = {"solve_s": list(est.solve_seconds), "stamps": stamps[: len(est.solve_seconds)], "cpu_s": cpu,
            "switches": switches, "keyframes": est.keyframes, "outputs": report.outputs, "gc": collections_log}
     times_path.write_text(json.dumps(doc))
@@ -225,12 +225,6 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _child_config(folder: Path, out: Path) -> Path:
     data = yaml.safe_load((folder / "config.yaml").read_text())
     data["robot"]["urdf"] = str((folder / "robot.urdf").resolve())
@@ -252,17 +246,17 @@ def long_run(session_folder: Path, rate: float, out: Path, calibration: Path | N
         calibration: X's prior; default DIR/truth/extrinsic.yaml.
         progress: called with one line now and then (None: quiet).
     """
-    from estimator import graph as g
-    from estimator import messages as msgs
-    from estimator import zenoh_io as zio
-    from estimator import zenoh_tools as zt
+    from estimator.solve import graph as g
+    from estimator.io import messages as msgs
+    from estimator.wire import zenoh_io as zio
+    from estimator.wire import tools as zt
     from estimator.config import ZenohConfig
-    from estimator.simulate import load_truth
+    from estimator.sim.simulate import load_truth
 
     out.mkdir(parents=True, exist_ok=True)
     calibration = calibration or session_folder / "truth" / "extrinsic.yaml"
     config_path = _child_config(session_folder, out)
-    port = _free_port()
+    port = zio.free_port()
     times_path = out / "update_times.json"
     times_path.unlink(missing_ok=True)
     state_file = out / "long_run.state.yaml"
@@ -425,7 +419,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.serve:
         return serve(args.config, args.calibration, args.listen, args.state_file, args.times)
 
-    from estimator.simulate import SimOptions, simulate
+    from estimator.sim.simulate import SimOptions, simulate
 
     with tempfile.TemporaryDirectory(prefix="slamcal-long-run-") as tmp:
         out = args.out or Path(tmp)

@@ -2,8 +2,8 @@
 
 ``simulated(robot, scenario, seed, **options)`` writes a session once per
 argument set for the whole test run (the folders live under pytest's
-session tmp dir) and returns its folder DIR; see estimator/simulate.py for
-DIR's layout and ``estimator.simulate.load_truth`` to read DIR/truth.
+session tmp dir) and returns its folder DIR; see estimator/sim/simulate.py for
+DIR's layout and ``estimator.sim.simulate.load_truth`` to read DIR/truth.
 Sessions are shared: treat them as read-only.
 """
 
@@ -18,7 +18,7 @@ from typing import Any
 import pytest
 from rosbags.highlevel import AnyReader
 
-from estimator.simulate import SimOptions, simulate
+from estimator.sim.simulate import SimOptions, simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOTS_DIR = ROOT / "config" / "robots"
@@ -76,7 +76,7 @@ def simulated(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Path]:
     """A factory ``simulated(robot, scenario, seed, **options) -> DIR``, cached for the run.
 
     ``robot`` is a shipped robot name or a config path; ``options`` are
-    ``estimator.simulate.SimOptions`` fields (e.g. ``duration=12, noise=False``).
+    ``estimator.sim.simulate.SimOptions`` fields (e.g. ``duration=12, noise=False``).
     """
     root = tmp_path_factory.mktemp("simulated")
     cache: dict[tuple, Path] = {}

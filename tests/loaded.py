@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from estimator.config import Config
-from estimator.samples import Samples
-from estimator.session import read_session
-from estimator.simulate import load_truth
+from estimator.core.samples import Samples
+from estimator.io.session import read_session
+from estimator.sim.simulate import load_truth
 
 DRIFT_DURATION = 180.0  # s: the drift sessions of these tests (the scenario's own is 600 s)
 

@@ -13,13 +13,14 @@ from pathlib import Path
 import numpy as np
 from rosbags.highlevel import AnyReader
 
-from estimator import graph as g
-from estimator import messages as msgs
-from estimator.calibration_io import Calibration
+from estimator.solve import graph as g
+from estimator.io import messages as msgs
+from estimator.core.calibration import Calibration
 from estimator.config import Config
-from estimator.daemon import DevicePose, FloorSample, JointSample, OdomSample, matrix_from_tq
-from estimator.online import OnlineEstimator
-from estimator.simulate import load_truth
+from estimator.core.interface import DevicePose, FloorSample, JointSample, OdomSample
+from estimator.core.poses import matrix_from_tq
+from estimator.solve.online import OnlineEstimator
+from estimator.sim.simulate import load_truth
 
 
 @dataclass

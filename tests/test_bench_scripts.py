@@ -42,7 +42,7 @@ def test_bench_smooth_figures_hold_together(tmp_path, capsys):
     out = capsys.readouterr().out
     rates = {m.group(1).strip(): float(m.group(2))
              for m in re.finditer(r"^(\S.*?\))\s+\d+\.\d+\s+(\d+)x", out, re.M)}
-    assert set(rates) >= {"smoothing (estimator.smooth)", "Eq. 5 alone (align_to_floor_batch)"}, out
+    assert set(rates) >= {"smoothing (estimator.solve.smooth)", "Eq. 5 alone (align_to_floor_batch)"}, out
     ratio = float(re.search(r"throughput = (\d+\.\d+)", out).group(1))
-    expected = rates["Eq. 5 alone (align_to_floor_batch)"] / rates["smoothing (estimator.smooth)"]
+    expected = rates["Eq. 5 alone (align_to_floor_batch)"] / rates["smoothing (estimator.solve.smooth)"]
     assert ratio == pytest.approx(expected, rel=0.02)

@@ -17,13 +17,14 @@ import gtsam
 import numpy as np
 import pytest
 
-from estimator.calibrate import calibrate, select_pairs, static_stretches
-from estimator.calibration_io import PARAMETERS, read_calibration
+from estimator.solve.calibrate import calibrate, select_pairs, static_stretches
+from estimator.core.calibration import PARAMETERS
+from estimator.io.calibfile import read_calibration
 from estimator.cli import main as cli_main
 from estimator.config import Config, ExtrinsicGuess
-from estimator.kinematics import RobotModel
-from estimator.session import read_session
-from estimator.simulate import load_truth
+from estimator.core.kinematics import RobotModel
+from estimator.io.session import read_session
+from estimator.sim.simulate import load_truth
 
 
 def _load(folder: Path, guess: str = "config") -> tuple:

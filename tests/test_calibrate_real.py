@@ -8,10 +8,10 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
-from estimator.calibrate import calibrate
+from estimator.solve.calibrate import calibrate
 from estimator.config import Config
-from estimator.session import read_session
-from estimator.trajectories import import_trajectories
+from estimator.io.session import read_session
+from estimator.io.trajectories import import_trajectories
 
 # shared/ lies beside the checkout (here and in CI's fresh clone).
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"

@@ -18,17 +18,21 @@ import numpy as np
 import pytest
 import yaml
 
-from estimator import daemon as dm
-from estimator import messages as msgs
-from estimator import poses
-from estimator import zenoh_io as zio
-from estimator import zenoh_tools as zt
-from estimator.bagio import SessionWriter
-from estimator.calibration_io import Calibration, read_calibration, write_calibration
+from estimator.wire import daemon as dm
+from estimator.solve.passthrough import PassThroughEstimator
+from estimator.core.poses import matrix_from_tq, tq_from_matrix
+from estimator.wire.run import ESTIMATORS, make_estimator
+from estimator.io import messages as msgs
+from estimator.core import poses
+from estimator.wire import zenoh_io as zio
+from estimator.wire import tools as zt
+from estimator.io.bags import SessionWriter
+from estimator.core.calibration import Calibration
+from estimator.io.calibfile import read_calibration, write_calibration
 from estimator.config import Config
 from estimator.errors import ConfigError
-from estimator.kinematics import RobotModel
-from estimator.simulate import load_truth
+from estimator.core.kinematics import RobotModel
+from estimator.sim.simulate import load_truth
 from tests.reliability import rel_util as rel
 from tests.reliability.rel_util import NO_SCOUTING, free_port
 
@@ -137,15 +141,15 @@ def test_fast_pose_conversions_match_scipy():
     quats = [np.eye(4)[i] for i in range(4)] + [q / np.linalg.norm(q) for q in rng.normal(size=(200, 4))]
     for q in quats:
         t = rng.normal(size=3)
-        T = dm.matrix_from_tq(t, q)
+        T = matrix_from_tq(t, q)
         assert np.allclose(T, poses.from_tq(t, q), atol=1e-12)
-        t2, q2 = dm.tq_from_matrix(T)
+        t2, q2 = tq_from_matrix(T)
         assert np.allclose(t2, t, atol=1e-12)
         assert q2[3] >= 0 and np.linalg.norm(q2) == pytest.approx(1.0)
         assert np.allclose(poses.from_tq(t2, q2), T, atol=1e-9)
 
 
-@pytest.mark.parametrize("kind", dm.ESTIMATORS)
+@pytest.mark.parametrize("kind", ESTIMATORS)
 def test_daemon_answers_a_simulated_session_close_to_the_truth(simulated, tmp_path, kind):
     """A simulated rover session replayed at 5x: every device pose answered, near the true footprint."""
     folder = simulated("rover", "bidir", 0, duration=5.0, noise=False)
@@ -153,7 +157,7 @@ def test_daemon_answers_a_simulated_session_close_to_the_truth(simulated, tmp_pa
     config = dataclasses.replace(config, zenoh=NO_SCOUTING)
     truth = load_truth(folder)
     calibration = read_calibration(folder / "truth" / "extrinsic.yaml")
-    estimator = dm.make_estimator(kind, config, calibration)
+    estimator = make_estimator(kind, config, calibration)
     with running_daemon(config, tmp_path, estimator=estimator) as (endpoint, keys, _):
         client = Client(endpoint, keys)
         try:
@@ -286,7 +290,7 @@ def test_joint_groups_sharing_a_stamp_are_not_duplicates(config, tmp_path):
     assert np.allclose(poses.from_tq(got.translation, got.quat_xyzw), want, atol=1e-6)
 
 
-class FlakyEstimator(dm.PassThroughEstimator):
+class FlakyEstimator(PassThroughEstimator):
     """Raises on every second device pose and in every health() call."""
 
     def on_device_pose(self, pose):
@@ -390,13 +394,14 @@ def test_calibration_is_latched_for_late_joiners(config, tmp_path, calib_file):
 
 def test_bad_prefix_and_mismatched_calibration_are_config_errors(config, tmp_path, calib_file):
     with pytest.raises(ConfigError, match="prefix"):
-        dm.run_daemon(config, prefix="bad//prefix", stop_event=threading.Event())
+        dm.run_daemon(config, make_estimator("pass-through", config, None), prefix="bad//prefix",
+                      stop_event=threading.Event())
     other = tmp_path / "other.yaml"
     data = yaml.safe_load(calib_file.read_text())
     data["mount_frame"] = "base_link"
     other.write_text(yaml.safe_dump(data))
     with pytest.raises(ConfigError, match="mount_frame"):
-        dm.run_daemon(config, calibration=other, stop_event=threading.Event())
+        make_estimator("pass-through", config, read_calibration(other))
 
 
 def test_the_run_command_stops_cleanly_on_sigterm(config, tmp_path):

@@ -22,17 +22,17 @@ import numpy as np
 import pytest
 import yaml
 
-from estimator import daemon as dm
-from estimator import graph as g
-from estimator import messages as msgs
-from estimator import poses
-from estimator import zenoh_io as zio
-from estimator import zenoh_tools as zt
-from estimator.calibration_io import read_calibration
+from estimator.wire.run import make_estimator
+from estimator.solve import graph as g
+from estimator.io import messages as msgs
+from estimator.core import poses
+from estimator.wire import zenoh_io as zio
+from estimator.wire import tools as zt
+from estimator.io.calibfile import read_calibration
 from estimator.config import Config
-from estimator.kinematics import RobotModel
-from estimator.session import read_session
-from estimator.simulate import load_truth
+from estimator.core.kinematics import RobotModel
+from estimator.io.session import read_session
+from estimator.sim.simulate import load_truth
 from tests.test_daemon import NO_SCOUTING, Client, free_port, running_daemon
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _replay_into_daemon(folder: Path, config: Config, calibration_path: Path, tmp_path: Path, rate: float):
     """Replay DIR/session into an online daemon; (stamps, map_T_footprint) of every answer, and the last status."""
     calibration = read_calibration(calibration_path)
-    estimator = dm.make_estimator("online", config, calibration)
+    estimator = make_estimator("online", config, calibration)
     with running_daemon(config, tmp_path, estimator=estimator) as (endpoint, keys, _):
         client = Client(endpoint, keys)
         try:
@@ -132,7 +132,7 @@ def _split_session(folder: Path, t_split: float, out: Path) -> tuple[Path, Path]
     """The session cut in two at t_split (log time), as two bags."""
     from rosbags.highlevel import AnyReader
 
-    from estimator.bagio import SessionWriter
+    from estimator.io.bags import SessionWriter
 
     parts = (out / "first", out / "second")
     with AnyReader([folder / "session"], default_typestore=msgs.TYPESTORE) as reader, \
@@ -186,8 +186,8 @@ def test_sigterm_and_restart_resume_as_accurate(simulated, tmp_path: Path) -> No
 
 def test_the_daemon_puts_robot_stamps_on_the_device_clock(simulated, tmp_path: Path) -> None:
     """Issue 7: with calib.yaml's time_offset the daemon's footprints are right on unsynchronised clocks."""
-    from estimator.calibrate import calibrate_session
-    from estimator.calibration_io import write_calibration
+    from estimator.solve.calibrate import calibrate_session
+    from estimator.io.calibfile import write_calibration
 
     folder = simulated("rover", "rover", 4, clock_offset=-35.0)
     config = _config(folder)

@@ -21,7 +21,7 @@ import pytest
 
 from estimator.config import Config, RobotConfig
 from estimator.errors import ConfigError
-from estimator.kinematics import RobotModel
+from estimator.core.kinematics import RobotModel
 
 
 def trans(x: float, y: float, z: float) -> np.ndarray:

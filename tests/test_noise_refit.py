@@ -9,9 +9,9 @@ import gtsam
 import numpy as np
 import pytest
 
-from estimator.calibrate import calibrate
+from estimator.solve.calibrate import calibrate
 from estimator.config import Config
-from estimator.session import read_session
+from estimator.io.session import read_session
 
 
 def _errors(X: gtsam.Pose3, X_true: np.ndarray) -> np.ndarray:
@@ -25,7 +25,7 @@ def _tracker_pair(tmp_path: Path, seed: int, translation_noise: float) -> tuple:
     """Two rigidly attached trackers (60 s, 30 Hz) as a session: the device's path noisy, its turns as configured."""
     from scipy.spatial.transform import Rotation
 
-    from estimator.trajectories import import_trajectories, write_tum
+    from estimator.io.trajectories import import_trajectories, write_tum
 
     rng = np.random.default_rng(seed)
     t = np.arange(0.0, 60.0, 1 / 30)
@@ -65,7 +65,7 @@ def test_noisy_paths_do_not_drag_the_rotation(tmp_path: Path, seed: int) -> None
     translations 150x too heavily against the turns and pull the rotation
     through the lever arm: 0.09-0.14 deg off on these seeds, against 0.01-0.02.
     """
-    from estimator import calibrate as cal
+    from estimator.solve import calibrate as cal
 
     config, samples, X_true = _tracker_pair(tmp_path, seed, translation_noise=0.02)
     result = calibrate(samples, config)

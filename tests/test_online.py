@@ -1,4 +1,4 @@
-"""The online estimator (estimator.online) and the shared graph pieces (estimator.graph).
+"""The online estimator (estimator.solve.online) and the shared graph pieces (estimator.solve.graph).
 
 Real GTSAM, real Pinocchio, sessions from the simulator (Pepper). Tolerances:
 the device pose noise is 1 mm / 0.5 mrad and the floor's tilt noise 1 mrad,
@@ -19,14 +19,15 @@ import numpy as np
 import pytest
 import yaml
 
-from estimator import daemon as dm
-from estimator import graph as g
-from estimator import online
-from estimator import poses
-from estimator.calibration_io import Calibration, read_calibration
+from estimator.core.interface import DevicePose, Estimator, FloorSample, JointSample, OdomSample
+from estimator.solve import graph as g
+from estimator.solve import online
+from estimator.core import poses
+from estimator.core.calibration import Calibration
+from estimator.io.calibfile import read_calibration
 from estimator.config import Config
-from estimator.online import OnlineEstimator, run_online
-from estimator.samples import Samples
+from estimator.solve.online import OnlineEstimator, run_online
+from estimator.core.samples import Samples
 
 from tests.loaded import DRIFT_DURATION, Loaded, load  # noqa: E402 - shared with the other test module
 
@@ -114,7 +115,7 @@ def test_a_non_finite_keyframe_is_rejected_before_gtsam(swing):
     part = swing.samples.select(np.arange(len(swing.samples)) < 300)
     run_online(part, swing.config, cal, estimator=est)
     bad = np.full((4, 4), np.nan)
-    est.on_device_pose(dm.DevicePose(float(part.stamps[-1]) + 1.0, "map", bad))
+    est.on_device_pose(DevicePose(float(part.stamps[-1]) + 1.0, "map", bad))
     est.solve()
     h = est.health()
     assert h["rejected_keyframes"] == 1 and h["solver_failures"] == 0
@@ -263,7 +264,7 @@ def test_background_solver_answers_at_once_and_catches_up(swing):
     cal = read_calibration(swing.folder / "calibration_supplied.yaml")
     est = OnlineEstimator(swing.config, cal, background=True)
     try:
-        assert isinstance(est, dm.Estimator)
+        assert isinstance(est, Estimator)
         _, T, _ = run_online(swing.samples, swing.config, cal, estimator=est)
         for _ in range(200):
             if est.pending() == 0 and est.keyframes >= 80:
@@ -342,7 +343,7 @@ def test_footprint_covariance_follows_the_first_order_model():
     quiet = g.GraphNoise(np.full(6, 1e-12), np.full(6, 1e-12), noise.floor, 0.0, 0.0, 3.0)
     S = np.diag(rng.uniform(1e-6, 1e-4, 6))
     got = g.footprint_covariances(M0.matrix()[None], X.matrix(), F.matrix()[None], S, quiet)[0]
-    from estimator.messages import covariance_to_ros
+    from estimator.io.messages import covariance_to_ros
 
     want = covariance_to_ros(M0.rotation().matrix(), Ad @ S @ Ad.T)
     assert np.allclose(got, want, rtol=1e-9, atol=1e-18)
@@ -360,7 +361,7 @@ def test_prior_is_broad_where_the_calibration_is_undetermined():
     cov = np.diag([1e-6, 1e-6, 1e6, 1e-8, 1e-8, 1e-8])  # tz undetermined (calibrate writes 1e6)
     obs = {"tx": "motion", "ty": "motion", "tz": "unobservable", "rx": "motion", "ry": "motion", "rz": "motion"}
     P = g.prior_covariance(Calibration("m", X, cov, obs))
-    from estimator.calibration_io import covariance_in_mount_axes
+    from estimator.core.calibration import covariance_in_mount_axes
 
     mount = covariance_in_mount_axes(X, P)
     assert mount[2, 2] == pytest.approx(g.BROAD_TRANSLATION**2)
@@ -383,8 +384,8 @@ def test_odometry_is_interpolated_at_the_device_stamp(swing):
     T1 = np.eye(4)
     T1[:3, 3] = [1.0, 0.0, 0.0]
     T1[:3, :3] = gtsam.Rot3.Rz(0.4).matrix()
-    est.on_odom(dm.OdomSample(10.0, "odom", "base_footprint", np.eye(4)))
-    est.on_odom(dm.OdomSample(11.0, "odom", "base_footprint", T1))
+    est.on_odom(OdomSample(10.0, "odom", "base_footprint", np.eye(4)))
+    est.on_odom(OdomSample(11.0, "odom", "base_footprint", T1))
     mid = est.odom_at(10.25)
     assert mid[:3, 3] == pytest.approx([0.25, 0.0, 0.0])
     assert math.degrees(float(poses.angle_between(np.eye(4), mid))) == pytest.approx(math.degrees(0.1))
@@ -464,13 +465,13 @@ def test_every_answer_of_a_session_equals_the_batch_reference(swing):
         plane = None
         for k in range(len(s)):
             stamp = float(s.stamps[k])
-            est.on_joints(dm.JointSample(stamp, names, s.joint_positions[k]))
+            est.on_joints(JointSample(stamp, names, s.joint_positions[k]))
             if s.floor is not None and k % 30 == 0:  # a new plane now and then, alternately tilted
                 tilt = np.array([0.02, -0.01, 0.0, 0.01]) if k % 60 == 0 else np.zeros(4)
                 plane = s.floor[k] + tilt
-                est.on_floor(dm.FloorSample(stamp, plane))
+                est.on_floor(FloorSample(stamp, plane))
             prev = est._prev_frame
-            answer = est.on_device_pose(dm.DevicePose(stamp, "map", s.map_T_device[k]))
+            answer = est.on_device_pose(DevicePose(stamp, "map", s.map_T_device[k]))
             F = est._prev_frame[1]
             rate = 0.0 if prev is None else g.mount_rate_step(prev[0], prev[1], stamp, F)
             T_ref, C_ref = est.footprint(s.map_T_device[k], F, plane, mount_rate=rate)
@@ -485,14 +486,14 @@ def test_the_calibration_change_is_reported_once_per_move(swing):
     cal = read_calibration(swing.folder / "calibration_supplied.yaml")
     est = OnlineEstimator(swing.config, cal, background=False)
     D = np.eye(4)
-    assert not est.on_device_pose(dm.DevicePose(1.0, "map", D)).calibration_changed
+    assert not est.on_device_pose(DevicePose(1.0, "map", D)).calibration_changed
     moved = est._estimate.X.copy()
     moved[:3, 3] += [0.01, 0.0, 0.0]
     est._estimate = online._Estimate.of(2.0, moved, est._estimate.covariance, est.noise)
-    flags = [est.on_device_pose(dm.DevicePose(1.0 + 0.1 * i, "map", D)).calibration_changed for i in range(1, 4)]
+    flags = [est.on_device_pose(DevicePose(1.0 + 0.1 * i, "map", D)).calibration_changed for i in range(1, 4)]
     assert flags == [True, False, False]
     est._estimate = online._Estimate.of(3.0, moved, est._estimate.covariance, est.noise)  # a new, unmoved estimate
-    assert not est.on_device_pose(dm.DevicePose(2.0, "map", D)).calibration_changed
+    assert not est.on_device_pose(DevicePose(2.0, "map", D)).calibration_changed
 
 
 def test_the_single_pose_path_is_leaner_than_the_batch_functions():

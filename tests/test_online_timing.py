@@ -20,17 +20,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimator import daemon as dm
-from estimator import messages as msgs
-from estimator import poses
-from estimator import zenoh_io as zio
-from estimator import zenoh_tools as zt
-from estimator.calibration_io import Calibration, read_calibration
+from estimator.core.events import Event
+from estimator.core.interface import JointSample
+from estimator.solve.passthrough import JOINTS_STOPPED, PassThroughEstimator
+from estimator.wire.run import make_estimator
+from estimator.io import messages as msgs
+from estimator.core import poses
+from estimator.wire import zenoh_io as zio
+from estimator.wire import tools as zt
+from estimator.core.calibration import Calibration
+from estimator.io.calibfile import read_calibration
 from estimator.config import Config
-from estimator.kinematics import RobotModel
-from estimator.online import OnlineEstimator
-from estimator.online_timing import STEP_RUN, Measurement, OnlineTiming
-from estimator.simulate import load_truth
+from estimator.core.kinematics import RobotModel
+from estimator.solve.online import OnlineEstimator
+from estimator.timing.online import STEP_RUN, Measurement, OnlineTiming
+from estimator.sim.simulate import load_truth
 from tests.online_feed import feed_session
 from tests.test_daemon import NO_SCOUTING, Client, running_daemon
 
@@ -199,7 +203,7 @@ def test_the_daemon_holds_poses_back_for_late_joints_and_publishes_its_timing(si
     results = {}
     for hold in (0.0, 0.4):
         config = dataclasses.replace(base, daemon=dataclasses.replace(base.daemon, hold_back=hold))
-        estimator = dm.make_estimator("online", config, cal)
+        estimator = make_estimator("online", config, cal)
         with running_daemon(config, tmp_path / f"h{hold}", estimator=estimator) as (endpoint, keys, _):
             client = Client(endpoint, keys)
             attachments: queue.SimpleQueue = queue.SimpleQueue()
@@ -216,7 +220,7 @@ def test_the_daemon_holds_poses_back_for_late_joints_and_publishes_its_timing(si
         values = [msgs.pose_from_msg(a) for a in answers]
         T = poses.from_tq(np.array([v.translation for v in values]), np.array([v.quat_xyzw for v in values]))
         idx = np.searchsorted(truth.stamps, stamps)
-        from estimator import graph as g
+        from estimator.solve import graph as g
 
         err = g.horizontal_errors(T, truth.map_T_footprint[idx], np.asarray(truth.scenario["floor_coef"]))
         results[hold] = (stamps, err, status, attachments)
@@ -277,7 +281,7 @@ def test_refinements_go_on_after_the_clocks_restart(simulated) -> None:
     est = fed.estimator
     first = est.clock.updates
     assert first >= 2
-    again = feed_session(folder, config, cal, estimator=est, first_event=dm.CLOCK_RESET_EVENT)
+    again = feed_session(folder, config, cal, estimator=est, first_event=Event.CLOCK_RESET)
     assert est.clock.searches == 1  # a robot clock that reset is searched again, without a guess
     assert est.clock.updates >= 2 * first - 1
     assert again.estimator.joint_latency == pytest.approx(0.15, abs=2e-3)
@@ -289,9 +293,9 @@ def test_hold_back_does_not_wait_for_joints_that_do_not_come(simulated) -> None:
     folder = simulated("pepper", "swing", 0)
     config = _config(folder)
     cal = read_calibration(folder / "calibration_supplied.yaml")
-    est = dm.PassThroughEstimator(config, cal)
+    est = PassThroughEstimator(config, cal)
     assert est.covered(150.0)  # no joint state ever: nothing to wait for
-    est.on_joints(dm.JointSample(100.0, ("HeadPitch",), np.array([0.1])))
+    est.on_joints(JointSample(100.0, ("HeadPitch",), np.array([0.1])))
     assert est.covered(99.9) and not est.covered(100.1)  # they flow: wait for the one of 100.1 s
-    est._last_joint_arrival = time.monotonic() - 2 * dm.JOINTS_STOPPED  # then they stopped
+    est._last_joint_arrival = time.monotonic() - 2 * JOINTS_STOPPED  # then they stopped
     assert est.covered(100.1)

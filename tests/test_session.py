@@ -18,14 +18,14 @@ from rosbags.rosbag2 import StoragePlugin, Writer as Ros2Writer
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
 
-from estimator import messages as msgs
-from estimator import poses
-from estimator.bagio import SessionWriter
+from estimator.io import messages as msgs
+from estimator.core import poses
+from estimator.io.bags import SessionWriter
 from estimator.config import Config
 from estimator.errors import SessionError
-from estimator.kinematics import RobotModel
-from estimator.session import read_session
-from estimator.simulate import load_truth
+from estimator.core.kinematics import RobotModel
+from estimator.io.session import read_session
+from estimator.sim.simulate import load_truth
 
 ROS1 = get_typestore(Stores.ROS1_NOETIC)
 

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 import yaml
 
-from estimator import poses
+from estimator.core import poses
 from estimator.config import Config
 from estimator.errors import ConfigError, InputError, SessionError
-from estimator.kinematics import RobotModel
-from estimator.simulate import (
+from estimator.core.kinematics import RobotModel
+from estimator.sim.simulate import (
     NOMINAL_MOUNT_P_DEVICE,
     NOMINAL_MOUNT_R_DEVICE,
     SCENARIOS,

@@ -1,4 +1,4 @@
-"""Offline smoothing (estimator.smooth): accuracy against the simulator's truth, the CLI, its files.
+"""Offline smoothing (estimator.solve.smooth): accuracy against the simulator's truth, the CLI, its files.
 
 Sessions and tolerances as in test_online.py (the drift session is 180 s long).
 """
@@ -12,15 +12,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimator import graph as g
-from estimator import messages as msgs
-from estimator import smooth as sm
-from estimator.kinematics import RobotModel
-from estimator.calibration_io import Calibration, read_calibration
+from estimator.solve import graph as g
+from estimator.io import messages as msgs
+from estimator.solve import smooth as sm
+from estimator.core.kinematics import RobotModel
+from estimator.core.calibration import Calibration
+from estimator.io.calibfile import read_calibration
 from estimator.errors import ConfigError, SessionError, SlamcalError
-from estimator.online import run_online
-from estimator.samples import Samples
-from estimator.simulate import load_truth
+from estimator.solve.online import run_online
+from estimator.core.samples import Samples
+from estimator.sim.simulate import load_truth
 
 from tests.loaded import DRIFT_DURATION, Loaded, load  # noqa: E402 - shared with the other test module
 
@@ -71,7 +72,7 @@ def test_drift_smoothing_beats_online(drift):
     assert rms(err) < 0.01, f"smoothed RMS {rms(err):.4f} m"
     assert rms(err) < rms(err_online), f"smoothed RMS {rms(err):.4f} m, online {rms(err_online):.4f} m"
     # X(t) follows the slip over the whole session, start and end alike.
-    from estimator import poses
+    from estimator.core import poses
 
     ang = np.degrees(poses.angle_between(result.mount_T_device, drift.truth_X))
     assert ang.max() < 0.3, f"smoothed X(t) off by up to {ang.max():.3f} deg"

@@ -1,4 +1,4 @@
-"""Clock offset and joint-state latency (estimator/timesync.py), on synthetic, simulated and real data.
+"""Clock offset and joint-state latency (estimator/timing/timesync.py), on synthetic, simulated and real data.
 
 Signs: calib.yaml's ``time_offset`` is device minus robot clock; the
 simulator's ``clock_offset`` is robot minus device, so ``time_offset =
@@ -17,14 +17,14 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from estimator import poses
-from estimator.calibrate import calibrate_session
-from estimator.calibration_io import read_calibration
+from estimator.core import poses
+from estimator.solve.calibrate import calibrate_session
+from estimator.io.calibfile import read_calibration
 from estimator.config import Config, TimeConfig
 from estimator.errors import SessionError
-from estimator.session import read_session, read_streams
-from estimator.simulate import load_truth
-from estimator.timesync import (
+from estimator.io.session import read_session, read_streams
+from estimator.sim.simulate import load_truth
+from estimator.timing.timesync import (
     Timing,
     apply_calibration_timing,
     estimate_time_offset,
@@ -38,7 +38,7 @@ from estimator.timesync import (
     qmul,
     timing_from_calibration,
 )
-from estimator.trajectories import import_trajectories
+from estimator.io.trajectories import import_trajectories
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 if not REAL.is_dir():

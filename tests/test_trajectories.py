@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from estimator import poses
-from estimator import trajectories
+from estimator.core import poses
+from estimator.timing import importing
 from estimator.config import Config
 from estimator.errors import InputError, SessionError
-from estimator.samples import InputReport
-from estimator.session import read_session
-from estimator.trajectories import import_trajectories, read_trajectory, read_tum, write_tum
+from estimator.core.samples import InputReport
+from estimator.io.session import read_session
+from estimator.io.trajectories import import_trajectories, read_trajectory, read_tum, write_tum
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "ethz_handeye_2017"
 if not REAL.is_dir():  # CI lays shared/ beside the checkout
@@ -121,14 +121,14 @@ def test_import_bad_line_writes_nothing(tmp_path):
 
 def parse(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser()
-    trajectories.add_arguments(parser)
+    importing.add_arguments(parser)
     return parser.parse_args(argv)
 
 
 def test_import_robot_arm_real(tmp_path, capsys):
     out = tmp_path / "arm"
     args = parse(["--mount", str(ARM_MOUNT), "--device", str(ARM_DEVICE), "--format", "csv", "--out", str(out)])
-    assert trajectories.main(args) == 0
+    assert importing.main(args) == 0
     printed = capsys.readouterr().out
     assert "nothing to fix" in printed and str(out / "session") in printed
     config = Config.from_yaml(out / "config.yaml")
@@ -150,8 +150,8 @@ def test_import_robot_arm_real(tmp_path, capsys):
     b = poses.angle_between(samples.map_T_device[:-30], samples.map_T_device[30:])
     assert np.median(np.abs(a - b)) < np.radians(1.0) and np.max(a) > np.radians(10)
     with pytest.raises(SessionError, match="exists already"):
-        trajectories.main(args)
-    assert trajectories.main(parse(["--mount", str(ARM_MOUNT), "--device", str(ARM_DEVICE), "--out", str(out),
+        importing.main(args)
+    assert importing.main(parse(["--mount", str(ARM_MOUNT), "--device", str(ARM_DEVICE), "--out", str(out),
                                     "--force"])) == 0  # csv inferred from the suffix
 
 
@@ -169,7 +169,7 @@ def test_import_reports_the_rows_it_fixed(tmp_path, capsys):
     assert report.count("out_of_order", str(FALCON_MOUNT)) == 0
     samples = read_session(session, Config.from_yaml(tmp_path / "falcon" / "config.yaml"))
     assert np.all(np.diff(samples.stamps) > 0) and len(samples) > 1000
-    assert trajectories.main(parse(["--mount", str(FALCON_MOUNT), "--device", str(FALCON_DEVICE),
+    assert importing.main(parse(["--mount", str(FALCON_MOUNT), "--device", str(FALCON_DEVICE),
                                     "--out", str(tmp_path / "falcon"), "--force"])) == 0
     printed = capsys.readouterr().out
     assert f"{late} out of order, {repeats} duplicate stamp" in printed

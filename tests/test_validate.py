@@ -11,10 +11,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from estimator import validate
+from estimator.io import validate
 from estimator.config import ValidationConfig
-from estimator.messages import JointValue, PlaneValue, PoseValue
-from estimator.samples import InputReport
+from estimator.io.messages import JointValue, PlaneValue, PoseValue
+from estimator.core.samples import InputReport
 
 CFG = ValidationConfig()
 TOPIC = "/device/pose"

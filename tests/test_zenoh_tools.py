@@ -18,10 +18,10 @@ import zenoh
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 
-from estimator import messages as msgs
-from estimator import zenoh_io as zio
-from estimator import zenoh_tools as zt
-from estimator.bagio import SessionWriter
+from estimator.io import messages as msgs
+from estimator.wire import zenoh_io as zio
+from estimator.wire import tools as zt
+from estimator.io.bags import SessionWriter
 from estimator.config import TopicsConfig, ZenohConfig
 from estimator.errors import ConfigError, SessionError
 
@@ -29,16 +29,10 @@ ROOT = Path(__file__).resolve().parents[1]
 NO_SCOUTING = ZenohConfig(multicast_scouting=False)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def peers():
     """Two Zenoh peers on loopback: (listener, connector, endpoint)."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    ep = f"tcp/127.0.0.1:{zio.free_port()}"
     a = zio.open_session(NO_SCOUTING, listen=[ep])
     b = zio.open_session(NO_SCOUTING, connect=[ep])
     yield a, b, ep
@@ -299,7 +293,7 @@ def _wait_listening(port: int, proc: subprocess.Popen, timeout: float = 20.0) ->
 
 @pytest.mark.parametrize("how", ["SIGTERM", "SIGKILL"])
 def test_record_process_survives_termination(tmp_path, how):
-    port = free_port()
+    port = zio.free_port()
     out = tmp_path / "rec"
     proc = _slamcal("record", "--out", str(out), "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast",
                     "--split", "0.2")

@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 import yaml
 
-from estimator import poses
-from estimator.calibration_io import Calibration, write_calibration
+from estimator.core import poses
+from estimator.core.calibration import Calibration
+from estimator.io.calibfile import write_calibration
 from estimator.config import Config
-from estimator.kinematics import RobotModel
+from estimator.core.kinematics import RobotModel
 from tests.reliability.rel_util import ROOT, Scene
 
 # The true mounting of the synthetic rover scenes: the shipped guess, a few degrees and 1-2 cm off.

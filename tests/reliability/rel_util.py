@@ -23,23 +23,19 @@ import numpy as np
 import yaml
 import zenoh
 
-from estimator import daemon as dm
-from estimator import graph as g
-from estimator import messages as msgs
-from estimator import poses
-from estimator import zenoh_io as zio
+from estimator.wire import daemon as dm
+from estimator.solve import graph as g
+from estimator.io import messages as msgs
+from estimator.core import poses
+from estimator.wire import zenoh_io as zio
+from estimator.wire.zenoh_io import free_port
 from estimator.config import Config, ZenohConfig
-from estimator.simulate import load_truth
+from estimator.io.calibfile import read_calibration
+from estimator.wire.run import make_estimator
+from estimator.sim.simulate import load_truth
 
 ROOT = Path(__file__).resolve().parents[2]
 NO_SCOUTING = ZenohConfig(multicast_scouting=False)
-
-
-def free_port() -> int:
-    """A TCP port free on loopback right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def sim_config(folder: Path, **daemon: Any) -> Config:
@@ -209,10 +205,16 @@ def running_daemon(config: Config, tmp_path: Path, *, listen: list[str] | None =
     ready = threading.Event()
     box: dict = {}
     kwargs.setdefault("state_file", tmp_path / "daemon.state.yaml")
+    calibration = kwargs.pop("calibration", None)
+    estimator = kwargs.pop("estimator", None)
+    if estimator is None:  # the pass-through, as `slamcal run --estimator pass-through` builds it
+        if isinstance(calibration, (str, Path)):
+            calibration = read_calibration(calibration)
+        estimator = make_estimator("pass-through", config, calibration)
 
     def target() -> None:
         try:
-            box["report"] = dm.run_daemon(config, listen=listen, stop_event=stop, ready=ready, **kwargs)
+            box["report"] = dm.run_daemon(config, estimator, listen=listen, stop_event=stop, ready=ready, **kwargs)
         except BaseException as exc:  # noqa: BLE001 - handed to the test
             box["error"] = exc
             ready.set()

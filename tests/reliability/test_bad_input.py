@@ -26,18 +26,18 @@ import yaml
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 
-from estimator import calibrate as cb
+from estimator.solve import calibrate as cb
 from estimator import cli
-from estimator import daemon as dm
-from estimator import evaluate as ev
-from estimator import messages as msgs
-from estimator import smooth as sm
-from estimator import zenoh_io as zio
-from estimator import zenoh_tools as zt
-from estimator.calibration_io import read_calibration, write_calibration
+from estimator.wire.run import make_estimator
+from estimator.sim import evaluate as ev
+from estimator.io import messages as msgs
+from estimator.solve import smooth as sm
+from estimator.wire import zenoh_io as zio
+from estimator.wire import tools as zt
+from estimator.io.calibfile import read_calibration, write_calibration
 from estimator.config import Config
-from estimator.session import read_session
-from estimator.simulate import load_truth
+from estimator.io.session import read_session
+from estimator.sim.simulate import load_truth
 from tests.reliability.rel_util import Client, as_arrays, running_daemon, sim_config, truth_errors
 
 RATIO = 1.5
@@ -127,7 +127,7 @@ def test_offline_every_fault_is_counted_and_accuracy_holds(pair, tmp_path, capsy
 
 def _replay(folder: Path, calibration, tmp_path: Path, caplog) -> tuple[np.ndarray, np.ndarray, dict]:
     config = sim_config(folder)
-    estimator = dm.make_estimator("online", config, calibration)
+    estimator = make_estimator("online", config, calibration)
     with running_daemon(config, tmp_path, estimator=estimator, state_file="") as run:
         client = Client(run.endpoint, run.keys)
         try:
@@ -143,10 +143,10 @@ def _replay(folder: Path, calibration, tmp_path: Path, caplog) -> tuple[np.ndarr
 
 
 def test_daemon_every_fault_is_counted_named_logged_and_accuracy_holds(pair, tmp_path, caplog):
-    caplog.set_level(logging.INFO, logger="estimator.daemon")
+    caplog.set_level(logging.INFO, logger="estimator.wire.daemon")
     faults, bidir = pair["faults"], pair["bidir"]
     s_f, T_f, status = _replay(faults["folder"], faults["calibration"], tmp_path / "f", caplog)
-    logged = [r.getMessage() for r in caplog.records if r.name == "estimator.daemon"]
+    logged = [r.getMessage() for r in caplog.records if r.name == "estimator.wire.daemon"]
     caplog.clear()
     s_b, T_b, status_b = _replay(bidir["folder"], bidir["calibration"], tmp_path / "b", caplog)
     scenario = faults["truth"].scenario
@@ -231,7 +231,7 @@ def test_offline_malformed_wrong_type_empty_and_zero_normal_are_counted(pair, tm
 
 
 def test_daemon_malformed_wrong_type_empty_and_zero_normal_are_counted(rover_config, tmp_path, caplog):
-    caplog.set_level(logging.INFO, logger="estimator.daemon")
+    caplog.set_level(logging.INFO, logger="estimator.wire.daemon")
     cases = [  # (key, payload, encoding type or a Zenoh encoding, reason)
         (zio.DEVICE_POSE, b"\x00\x01\x00\x00\x00", None, "decode_error"),
         (zio.DEVICE_POSE, b"", None, "decode_error"),
@@ -267,7 +267,7 @@ def test_daemon_malformed_wrong_type_empty_and_zero_normal_are_counted(rover_con
                                          and sum(v["received"] for v in s["inputs"].values()) == 2 * len(cases))
         finally:
             client.close()
-    logged = [r.getMessage() for r in caplog.records if r.name == "estimator.daemon"]
+    logged = [r.getMessage() for r in caplog.records if r.name == "estimator.wire.daemon"]
     want: dict[tuple[str, str], int] = {}
     for key, _, _, reason in cases:
         want[(key, reason)] = want.get((key, reason), 0) + 1
@@ -340,9 +340,9 @@ def test_config_floor_with_a_zero_normal_is_a_config_error(pair, tmp_path, capsy
 ])
 def test_finite_values_no_robot_means_are_rejected(make, reason):
     """Huge but finite numbers (a flipped exponent bit) would overflow the products downstream."""
-    from estimator import validate
+    from estimator.io import validate
     from estimator.config import ValidationConfig
-    from estimator.samples import InputReport
+    from estimator.core.samples import InputReport
 
     report = InputReport()
     assert validate.check_pose(make(), "/device/pose", report, ValidationConfig()) is None

@@ -21,10 +21,11 @@ import time
 import numpy as np
 import pytest
 
-from estimator import daemon as dm
-from estimator import poses
-from estimator import zenoh_io as zio
-from estimator.kinematics import RobotModel
+from estimator.wire import daemon as dm
+from estimator.wire.run import make_estimator
+from estimator.core import poses
+from estimator.wire import zenoh_io as zio
+from estimator.core.kinematics import RobotModel
 from tests.reliability.rel_util import Client, mutate, running_daemon, valid_payloads
 
 PER_KEY = 10_000
@@ -39,10 +40,10 @@ NAMED = {
 
 @pytest.mark.parametrize("kind", ["pass-through", "online"])
 def test_fuzzed_inputs_never_stop_the_daemon(rover_config, tmp_path, caplog, kind):
-    caplog.set_level(logging.INFO, logger="estimator.daemon")
+    caplog.set_level(logging.INFO, logger="estimator.wire.daemon")
     config = rover_config
     robot = RobotModel(config.robot)
-    estimator = dm.make_estimator(kind, config, None)
+    estimator = make_estimator(kind, config, None)
     joints = list(robot.joint_names)
     rng = np.random.default_rng(6)
     probes: list[float] = []
@@ -116,11 +117,11 @@ def test_fuzzed_messages_in_a_session_file_are_counted_not_fatal(simulated, tmp_
     from rosbags.highlevel import AnyReader
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from estimator import messages as msgs
-    from estimator.calibrate import calibrate
+    from estimator.io import messages as msgs
+    from estimator.solve.calibrate import calibrate
     from estimator.config import Config
     from estimator.errors import SlamcalError
-    from estimator.session import read_session
+    from estimator.io.session import read_session
 
     folder = simulated("pepper", "bidir", 0)
     config = Config.from_yaml(folder / "config.yaml")

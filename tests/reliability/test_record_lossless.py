@@ -29,10 +29,10 @@ import yaml
 import zenoh
 from rosbags.highlevel import AnyReader
 
-from estimator import daemon as dm
-from estimator import messages as msgs
-from estimator import zenoh_io as zio
-from estimator import zenoh_tools as zt
+from estimator.wire.run import make_estimator
+from estimator.io import messages as msgs
+from estimator.wire import zenoh_io as zio
+from estimator.wire import tools as zt
 from tests.reliability.rel_util import NO_SCOUTING, ROOT, Client, free_port, running_daemon, sim_config, subprocess_env
 
 
@@ -48,7 +48,7 @@ def test_everything_published_while_recording_is_in_the_file(simulated, tmp_path
     folder = simulated("pepper", "faults", 0)
     config = sim_config(folder)
     original = _read(folder / "session")
-    estimator = dm.make_estimator("pass-through", config, None)
+    estimator = make_estimator("pass-through", config, None)
     # Peers do not route for each other: the recorder listens, the daemon and the replaying client
     # connect to it (and the client to the daemon).
     rec_ep = f"tcp/127.0.0.1:{free_port()}"

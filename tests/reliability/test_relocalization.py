@@ -26,17 +26,17 @@ import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 
-from estimator import calibrate as cb
-from estimator import graph as g
-from estimator import messages as msgs
-from estimator import poses
-from estimator import smooth as sm
-from estimator import zenoh_tools as zt
-from estimator.bagio import SessionWriter
+from estimator.solve import calibrate as cb
+from estimator.solve import graph as g
+from estimator.io import messages as msgs
+from estimator.core import poses
+from estimator.solve import smooth as sm
+from estimator.wire import tools as zt
+from estimator.io.bags import SessionWriter
 from estimator.config import Config
-from estimator.online import OnlineEstimator
-from estimator.session import read_session
-from estimator.simulate import load_truth
+from estimator.solve.online import OnlineEstimator
+from estimator.io.session import read_session
+from estimator.sim.simulate import load_truth
 from tests.reliability.rel_util import Client, as_arrays, running_daemon, sim_config
 
 T_JUMP_AFTER = 30.0  # s after the session start: the permanent jump (inside the pitch sweeps)

@@ -34,9 +34,12 @@ from pathlib import Path
 import pytest
 import yaml
 
-from estimator import daemon as dm
-from estimator import zenoh_io as zio
-from estimator.calibration_io import read_calibration
+from estimator.wire import daemon as dm
+from estimator.core.interface import Estimator
+from estimator.solve.passthrough import PassThroughEstimator
+from estimator.wire.run import make_estimator
+from estimator.wire import zenoh_io as zio
+from estimator.io.calibfile import read_calibration
 from tests.reliability.rel_util import (
     Client,
     Scene,
@@ -90,11 +93,11 @@ def _answers(client: Client, stamps: list[float], timeout: float = 5.0) -> dict[
     return got
 
 
-def _online(config, calibration: Path) -> dm.Estimator:
-    return dm.make_estimator("online", config, read_calibration(calibration))
+def _online(config, calibration: Path) -> Estimator:
+    return make_estimator("online", config, read_calibration(calibration))
 
 
-def _holds(estimator: dm.PassThroughEstimator) -> Callable[[float], bool]:
+def _holds(estimator: PassThroughEstimator) -> Callable[[float], bool]:
     """``prime`` for ``_stream``: the estimator has the joint state of that stamp."""
     return lambda stamp: estimator._last_joint_stamp is not None and abs(estimator._last_joint_stamp - stamp) < 1e-6
 
@@ -222,13 +225,14 @@ HAMMER = textwrap.dedent("""
     import json, os, random, signal, sys, time
     from pathlib import Path
     import yaml
-    from estimator import daemon as dm, zenoh_io as zio
+    from estimator.wire import daemon as dm
+    from estimator.wire import zenoh_io as zio
     from estimator.config import Config
 
     config = Config.from_yaml(sys.argv[1])
     path = Path(sys.argv[2])
     rounds = int(sys.argv[3])
-    est = dm.PassThroughEstimator(config)
+    est = PassThroughEstimator(config)
     daemon = dm.Daemon(config, est, zio.Keys("hammer"), None, path)
     rng = random.Random(6)
     results = []
@@ -273,7 +277,7 @@ def test_the_state_file_survives_sigkill_during_saves(rover_config, scene, scene
     assert not bad, bad[:3]
     assert all(r["save"] is not None for r in results[1:])  # every round got saves in
     # Each save replaces the file by a rename (a new inode), never writes into it.
-    est = dm.PassThroughEstimator(rover_config)
+    est = PassThroughEstimator(rover_config)
     daemon = dm.Daemon(rover_config, est, zio.Keys("x"), None, state_file)
     inode = state_file.stat().st_ino
     assert daemon.save_state(est.state()) and state_file.stat().st_ino != inode

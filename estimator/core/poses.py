@@ -8,6 +8,9 @@ order: ``quat_xyzw`` is ROS's and scipy's, gtsam's constructor is w-first).
 
 from __future__ import annotations
 
+import math
+from typing import Any
+
 import gtsam
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
@@ -97,3 +100,38 @@ def angle_between(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
     R = np.einsum("...ji,...jk->...ik", T_a[..., :3, :3], T_b[..., :3, :3])
     cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
     return np.arccos(cos)
+
+
+# Single poses on the per-pose path: plain float math, a tenth of numpy's call overhead.
+
+
+def matrix_from_tq(translation: Any, quat_xyzw: Any) -> np.ndarray:
+    """(4, 4) from a translation [m] and a unit quaternion xyzw (plain math: the per-pose path)."""
+    x, y, z, w = (float(v) for v in quat_xyzw)
+    out = np.empty((4, 4))
+    out[0] = (1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w), float(translation[0]))
+    out[1] = (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w), float(translation[1]))
+    out[2] = (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y), float(translation[2]))
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
+def tq_from_matrix(T: np.ndarray) -> tuple[list[float], list[float]]:
+    """Translation and unit quaternion xyzw (w >= 0) of a (4, 4) rigid transform (Shepperd's method)."""
+    (m00, m01, m02, tx), (m10, m11, m12, ty), (m20, m21, m22, tz) = T[:3].tolist()
+    trace = m00 + m11 + m22
+    if trace > 0:
+        s = 2.0 * math.sqrt(trace + 1.0)
+        q = [(m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s]
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
+        q = [0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s]
+    elif m11 > m22:
+        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
+        q = [(m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
+        q = [(m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s]
+    n = math.sqrt(sum(c * c for c in q))
+    sign = -1.0 if q[3] < 0 else 1.0
+    return [tx, ty, tz], [sign * c / n for c in q]

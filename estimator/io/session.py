@@ -1,7 +1,7 @@
 """Read a recorded session (rosbag2 MCAP or SQLite3, ROS 1 .bag) into aligned ``Samples``.
 
 The reader goes by header stamps, never by arrival: every stream is
-validated message by message (``estimator.validate``), sorted by stamp,
+validated message by message (``estimator.io.validate``), sorted by stamp,
 de-duplicated, checked for gaps and (the device pose) relocalization jumps,
 and then the robot side is interpolated at each accepted device stamp:
 
@@ -23,7 +23,7 @@ stream and at each relocalization jump or return; a new map segment
 (``Samples.map_segment``, what calibration keeps apart) only at the jumps and
 returns. Other reasons
 (``wrong_type``, ``malformed``, ``out_of_order``, ``duplicate_stamp``, and the
-per-message ones of ``estimator.validate``) are counted under their own topic.
+per-message ones of ``estimator.io.validate``) are counted under their own topic.
 """
 
 from __future__ import annotations
@@ -39,14 +39,14 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.serde import SerdeError
 
-from estimator import messages as msgs
-from estimator import poses
-from estimator import validate
+from estimator.io import messages as msgs
+from estimator.core import poses
+from estimator.io import validate
 from estimator.config import Config, ValidationConfig
 from estimator.errors import SessionError
-from estimator.kinematics import RobotModel
-from estimator.messages import JointValue, PoseValue
-from estimator.samples import InputReport, Samples
+from estimator.core.kinematics import RobotModel
+from estimator.io.messages import JointValue, PoseValue
+from estimator.core.samples import InputReport, Samples
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +82,7 @@ class SessionStreams:
     clock for joints, odometry and /mount/pose). ``log_minus_stamp`` holds,
     per topic, the median of (bag log time - header stamp) [s]: a recorder's
     receive clock against each sender's clock, the only hint a bag carries
-    of how its clocks relate (see ``estimator.timesync``).
+    of how its clocks relate (see ``estimator.timing.timesync``).
     """
 
     path: Path

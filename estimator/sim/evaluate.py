@@ -24,8 +24,8 @@ With ``--run``, what is missing is computed in-process first and written
 under the names above: the calibration (``slamcal calibrate`` on
 ``DIR/session``, unless a calibration is found: ``--calibration``, then
 ``DIR/calib.yaml``, then the swing scenario's ``DIR/calibration_supplied.yaml``),
-``traj.tum`` and ``traj_noadjust.tum`` (``estimator.smooth`` with that
-calibration) and ``online.tum`` (``estimator.online.run_online``).
+``traj.tum`` and ``traj_noadjust.tum`` (``estimator.solve.smooth`` with that
+calibration) and ``online.tum`` (``estimator.solve.online.run_online``).
 
 What it reports:
 
@@ -60,8 +60,9 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from estimator import poses
-from estimator.calibration_io import PARAMETERS, Calibration, read_calibration, write_calibration
+from estimator.core import poses
+from estimator.core.calibration import Calibration, PARAMETERS
+from estimator.io.calibfile import read_calibration, write_calibration
 from estimator.config import Config
 from estimator.errors import InputError, SessionError
 
@@ -191,7 +192,7 @@ def read_footprints(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     path = Path(path)
     if path.is_dir() or path.suffix in (".mcap", ".bag", ".db3"):
         return _bag_footprints(path)
-    from estimator.trajectories import read_tum
+    from estimator.io.trajectories import read_tum
 
     return read_tum(path)
 
@@ -199,7 +200,7 @@ def read_footprints(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 def _bag_footprints(path: Path) -> tuple[np.ndarray, np.ndarray]:
     from rosbags.highlevel import AnyReader
 
-    from estimator import messages as msgs
+    from estimator.io import messages as msgs
 
     rows: dict[float, np.ndarray] = {}
     try:
@@ -279,7 +280,7 @@ def evaluate(
         SessionError: DIR is not a simulated session folder, or holds nothing to evaluate.
         InputError, ConfigError: an unreadable output file.
     """
-    from estimator.simulate import load_truth
+    from estimator.sim.simulate import load_truth
 
     folder = Path(folder)
     _check_folder(folder)
@@ -439,13 +440,13 @@ def compute_outputs(folder: str | Path, calibration: str | Path | None = None, *
 
     The calibration: ``find_calibration``, else ``slamcal calibrate`` on
     DIR/session written to DIR/calib.yaml. Then ``traj.tum`` and
-    ``traj_noadjust.tum`` (``estimator.smooth``) and, with ``online``,
-    ``online.tum`` (``estimator.online.run_online``), each only when missing
+    ``traj_noadjust.tum`` (``estimator.solve.smooth``) and, with ``online``,
+    ``online.tum`` (``estimator.solve.online.run_online``), each only when missing
     (all with ``force``).
     """
-    from estimator import smooth as sm
-    from estimator.kinematics import RobotModel
-    from estimator.trajectories import write_tum
+    from estimator.solve import smooth as sm
+    from estimator.core.kinematics import RobotModel
+    from estimator.io.trajectories import write_tum
 
     folder = Path(folder)
     _check_folder(folder)
@@ -459,7 +460,7 @@ def compute_outputs(folder: str | Path, calibration: str | Path | None = None, *
     robot = RobotModel(config.robot)
     written: dict[str, Path] = {}
     if cal_path is None:
-        from estimator.calibrate import calibrate_session
+        from estimator.solve.calibrate import calibrate_session
 
         log.info("evaluate --run: calibrating %s", folder / "session")
         cal = calibrate_session(folder / "session", config, robot).calibration  # its timing first
@@ -472,7 +473,7 @@ def compute_outputs(folder: str | Path, calibration: str | Path | None = None, *
     as_calibrated, _ = sm.read_timed_session(folder / "session", config, robot, cal, estimate=False)
     for key in todo:
         if key == "online":
-            from estimator.online import run_online
+            from estimator.solve.online import run_online
 
             log.info("evaluate --run: online estimator over %s", folder / "session")
             stamps, T, _ = run_online(as_calibrated, config, cal)

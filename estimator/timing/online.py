@@ -1,6 +1,6 @@
 """Clock offset and joint latency in the daemon: slowly varying estimates.
 
-Offline, ``estimator.timesync`` finds both once per session (calib.yaml's
+Offline, ``estimator.timing.timesync`` finds both once per session (calib.yaml's
 ``time_offset`` and ``joint_latency``). A robot's clock drifts against the
 device's (crystals differ by tens of ppm; NTP slews and steps), and a joint
 state's latency changes with load; so the online estimator keeps both as a
@@ -54,10 +54,10 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from estimator import timesync
+from estimator.timing import timesync
 from estimator.config import TimeConfig
 from estimator.errors import ConfigError
-from estimator.kinematics import RobotModel
+from estimator.core.kinematics import RobotModel
 
 log = logging.getLogger(__name__)
 

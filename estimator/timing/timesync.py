@@ -12,7 +12,7 @@ Signs (one convention everywhere in slamcal):
 - Internally a robot stream's *shift* is what is added to its stamps to put
   them on the device clock: ``time_offset`` for odometry and /mount/pose,
   ``time_offset - joint_latency`` for joint states
-  (``estimator.session.align`` applies exactly these).
+  (``estimator.io.session.align`` applies exactly these).
 
 Method (offline: ``estimate_timing``; on buffers, for the daemon:
 ``estimate_time_offset``, ``refine_time_offset``, ``refine_timing``):
@@ -54,7 +54,7 @@ rotation residual of the fine pairs [rad], and their R_X alone
 (``short_pair_rotation_xyzw``, a diagnostic).
 
 Apart from ``apply_calibration_timing``, nothing here reads files:
-``estimate_timing`` takes ``estimator.session.SessionStreams``.
+``estimate_timing`` takes ``estimator.io.session.SessionStreams``.
 """
 
 from __future__ import annotations
@@ -68,14 +68,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from estimator import validate
+from estimator.io import validate
 from estimator.config import Config, TimeConfig
 
 if TYPE_CHECKING:
-    from estimator.calibration_io import Calibration
-    from estimator.kinematics import RobotModel
-    from estimator.samples import Samples
-    from estimator.session import SessionStreams
+    from estimator.core.calibration import Calibration
+    from estimator.core.kinematics import RobotModel
+    from estimator.core.samples import Samples
+    from estimator.io.session import SessionStreams
 
 log = logging.getLogger(__name__)
 
@@ -238,15 +238,15 @@ def apply_calibration_timing(session: str | Path | SessionStreams, config: Confi
     """Samples of a session aligned with the clock offset and joint latency of a calibration.
 
     Args:
-        session: a session path (bag) or ``estimator.session.SessionStreams``.
+        session: a session path (bag) or ``estimator.io.session.SessionStreams``.
         config: the slamcal config.
-        calibration: an ``estimator.calibration_io.Calibration`` (or its ``extra`` dict).
+        calibration: an ``estimator.io.calibfile.Calibration`` (or its ``extra`` dict).
         robot: the kinematics (built from the config when None).
 
     Returns:
-        ``estimator.samples.Samples`` on the device clock.
+        ``estimator.core.samples.Samples`` on the device clock.
     """
-    from estimator.session import SessionStreams, align, read_streams
+    from estimator.io.session import SessionStreams, align, read_streams
 
     streams = session if isinstance(session, SessionStreams) else read_streams(Path(session), config, robot)
     timing = timing_from_calibration(calibration)
@@ -890,8 +890,8 @@ def refine_timing(device_stamps: np.ndarray, device_quat_xyzw: np.ndarray,
 
 
 def _device_track(streams: SessionStreams, max_gap: float) -> RotationTrack:
-    from estimator.samples import InputReport
-    from estimator.session import _drop_inside_jumps
+    from estimator.core.samples import InputReport
+    from estimator.io.session import _drop_inside_jumps
 
     dev = streams.device
     keep = np.ones(len(dev.stamps), dtype=bool)
@@ -914,7 +914,7 @@ def _pose_track(stream: Any, max_gap: float) -> RotationTrack:
 
 def _joint_track(stream: Any, robot: RobotModel, max_gap: float) -> RotationTrack:
     """footprint_R_mount(q) at the joint stamps (thinned to 5 ms)."""
-    from estimator.session import _interpolate_joints
+    from estimator.io.session import _interpolate_joints
 
     st = stream.stamps
     keep = np.ones(len(st), dtype=bool)
@@ -950,7 +950,7 @@ def _log_hint(streams: SessionStreams, config: Config, robot_topic: str) -> floa
 
 
 def estimate_timing(streams: SessionStreams, config: Config) -> Timing:
-    """Clock offset and joint latency of a session's streams (``estimator.session.SessionStreams``).
+    """Clock offset and joint latency of a session's streams (``estimator.io.session.SessionStreams``).
 
     See the module docstring for the method and the rules for weak evidence.
     """

@@ -40,9 +40,9 @@ import zenoh.ext
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 
-from estimator import messages as msgs
-from estimator import zenoh_io as zio
-from estimator.calibration_io import atomic_write_text
+from estimator.io import messages as msgs
+from estimator.wire import zenoh_io as zio
+from estimator.core.files import atomic_write_text
 from estimator.config import Config, TopicsConfig
 from estimator.errors import ConfigError, SessionError
 

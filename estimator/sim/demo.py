@@ -8,15 +8,15 @@ With nothing but the install, into ``--out DIR`` (default: a new temporary folde
 2. ``DIR/swing``: a Pepper ``swing`` session of the same robot and strap (the
    same seed: the same true X; the head swings hard while the joint states
    lag 0.15 s, the paper's Fig. 8 experiment);
-3. the daemon (``estimator.daemon.run_daemon`` with the online estimator, in a
+3. the daemon (``estimator.wire.daemon.run_daemon`` with the online estimator, in a
    thread) on Zenoh: a peer listening on loopback on a free TCP port,
    multicast scouting off; a second peer replays the swing session into it
-   (``estimator.zenoh_tools.replay``, ``--rate`` times real time) and collects
+   (``estimator.wire.tools.replay``, ``--rate`` times real time) and collects
    every footprint on ``<prefix>/footprint/pose`` (-> ``daemon.tum``);
-4. the same swing session smoothed offline (``estimator.smooth``, ->
+4. the same swing session smoothed offline (``estimator.solve.smooth``, ->
    ``traj.tum``) and left uncorrected (the calibration's X, no adjustment, ->
    ``traj_noadjust.tum``);
-5. all of it evaluated against the truth (``estimator.evaluate``:
+5. all of it evaluated against the truth (``estimator.sim.evaluate``:
    ``DIR/swing/evaluation.png``, the paper's Fig. 8).
 
 Steps 3-5 run twice: with the bidir calibration (what a user does) and with
@@ -37,7 +37,6 @@ import dataclasses
 import logging
 import math
 import shutil
-import socket
 import tempfile
 import threading
 import time
@@ -51,7 +50,7 @@ import numpy as np
 from estimator.errors import ConfigError, SlamcalError
 
 if TYPE_CHECKING:
-    from estimator.calibration_io import Calibration
+    from estimator.core.calibration import Calibration
     from estimator.config import Config
 
 log = logging.getLogger(__name__)
@@ -103,13 +102,6 @@ class DemoResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def free_port() -> int:
-    """A TCP port on loopback that nothing listens on now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 class _Progress:
     def __init__(self, say: Callable[[str], None]) -> None:
         self.say = say
@@ -126,13 +118,13 @@ def _daemon_footprints(folder: Path, config: Config, calibration: Calibration, r
     Returns:
         (stamps (M,), map_T_footprint (M, 4, 4), device poses replayed, the daemon's report as a dict).
     """
-    from estimator import daemon as dm
-    from estimator import messages as msgs
-    from estimator import poses
-    from estimator import zenoh_io as zio
-    from estimator import zenoh_tools as zt
+    from estimator.wire import daemon as dm
+    from estimator.io import messages as msgs
+    from estimator.core import poses
+    from estimator.wire import zenoh_io as zio
+    from estimator.wire import tools as zt
     from estimator.config import ZenohConfig
-    from estimator.online import OnlineEstimator
+    from estimator.solve.online import OnlineEstimator
 
     zenoh_conf = ZenohConfig(mode="peer", multicast_scouting=False)
     config = dataclasses.replace(config, zenoh=zenoh_conf)
@@ -141,16 +133,15 @@ def _daemon_footprints(folder: Path, config: Config, calibration: Calibration, r
     box: dict[str, Any] = {}
     for attempt in range(3):
         # A free port can be taken between looking and listening: try another (when the port was ours to pick).
-        endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+        endpoint = f"tcp/127.0.0.1:{port or zio.free_port()}"
         ready = threading.Event()
         box.clear()
         estimator = OnlineEstimator(config, calibration)
 
         def serve(endpoint: str = endpoint, ready: threading.Event = ready, estimator: Any = estimator) -> None:
             try:
-                box["report"] = dm.run_daemon(config, calibration=calibration, prefix=keys.prefix,
-                                              listen=[endpoint], state_file="", stop_event=stop,
-                                              estimator=estimator, ready=ready)
+                box["report"] = dm.run_daemon(config, estimator, prefix=keys.prefix, listen=[endpoint],
+                                              state_file="", stop_event=stop, ready=ready)
             except BaseException as exc:  # noqa: BLE001 - handed to the caller
                 box["error"] = exc
                 ready.set()
@@ -239,15 +230,15 @@ def run_demo(
     Raises:
         DemoError: a step failed; ConfigError: bad options.
     """
-    from estimator import evaluate as ev
-    from estimator import smooth as sm
-    from estimator.calibrate import calibrate
-    from estimator.calibration_io import read_calibration, write_calibration
+    from estimator.sim import evaluate as ev
+    from estimator.solve import smooth as sm
+    from estimator.solve.calibrate import calibrate
+    from estimator.io.calibfile import read_calibration, write_calibration
     from estimator.config import Config
-    from estimator.kinematics import RobotModel
-    from estimator.session import read_session
-    from estimator.simulate import SimOptions, load_truth, simulate
-    from estimator.trajectories import write_tum
+    from estimator.core.kinematics import RobotModel
+    from estimator.io.session import read_session
+    from estimator.sim.simulate import SimOptions, load_truth, simulate
+    from estimator.io.trajectories import write_tum
 
     for c in calibrations:
         if c not in CALIBRATIONS:

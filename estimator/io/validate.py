@@ -1,6 +1,6 @@
 """Per-message input checks, shared by the session reader and the daemon.
 
-Each ``check_*`` function takes a decoded value (``estimator.messages``), the
+Each ``check_*`` function takes a decoded value (``estimator.io.messages``), the
 topic it came on, an ``InputReport`` and the ``ValidationConfig``; it returns
 the clean value (normalised where the contract allows it) or ``None``, and
 records every rejection or repair in the report as (topic, stamp, reason,
@@ -54,8 +54,8 @@ import math
 import numpy as np
 
 from estimator.config import ValidationConfig
-from estimator.messages import JointValue, PlaneValue, PoseValue
-from estimator.samples import InputReport
+from estimator.io.messages import JointValue, PlaneValue, PoseValue
+from estimator.core.samples import InputReport
 
 # A quaternion closer than this to unit length is normalised without a note
 # (float32 sources and text files differ from 1 by ~1e-7).

@@ -31,7 +31,7 @@ field                    meaning
 ``rejected``             dropped inputs by key and reason:
                          ``{key: {reason: n}}`` (a message dropped for two
                          reasons counts under both); reasons are those of
-                         ``estimator.validate`` (``nan``, ``quaternion_not_unit``,
+                         ``estimator.io.validate`` (``nan``, ``quaternion_not_unit``,
                          ``duplicate_stamp``, ``out_of_order``, ...) plus
                          ``decode_error`` (not a CDR message of the key's type,
                          or larger than ``MAX_PAYLOAD``),
@@ -102,9 +102,7 @@ the daemon starts fresh.
 
 from __future__ import annotations
 
-import argparse
 import collections
-import dataclasses
 import glob
 import json
 import logging
@@ -114,23 +112,31 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import numpy as np
 import yaml
 import zenoh
 
-from estimator import messages as msgs
-from estimator import poses
-from estimator import validate
-from estimator import zenoh_io as zio
-from estimator.calibration_io import Calibration, atomic_write_text, read_calibration
 from estimator.config import Config
-from estimator.errors import ConfigError
-from estimator.kinematics import RobotModel
-from estimator.online_timing import Shifts
-from estimator.samples import InputReport
-from estimator.zenoh_tools import add_common_arguments, config_from_args, install_stop_handlers, keys_from_args
+from estimator.core import poses
+from estimator.core.events import DROPPED, Event
+from estimator.core.files import atomic_write_text
+from estimator.core.interface import (
+    CalibrationEstimate,
+    DevicePose,
+    Estimator,
+    FloorSample,
+    FootprintEstimate,
+    JointSample,
+    OdomSample,
+)
+from estimator.core.kinematics import RobotModel
+from estimator.core.plain import to_plain
+from estimator.core.samples import InputReport
+from estimator.io import messages as msgs
+from estimator.io import validate
+from estimator.wire import zenoh_io as zio
 
 log = logging.getLogger(__name__)
 
@@ -142,435 +148,13 @@ CALIBRATION_PERIOD = 1.0  # s between /calibration messages when nothing changed
 # source (or a session replayed again), not an out-of-order message: the
 # stream starts afresh and the sample carries the event "clock_reset".
 CLOCK_RESET = 2.0
-CLOCK_RESET_EVENT = "clock_reset"
 # So many messages in a row before the stream's last stamp (in order among themselves)
 # are a source clock that stepped back by less than CLOCK_RESET: the stream starts afresh too.
 CLOCK_RESET_RUN = 5
 MAX_PAYLOAD = 1 << 20  # bytes: no input message of the contract comes near this
 REPORT_DETAILS = 4  # rejection details kept per message (for the log)
 LOG_PERIOD = 10.0  # s between log lines of one (key, reason) after its first
-JOINTS_STOPPED = 1.0  # s without a joint state: hold-back stops waiting for them
-LOUD_NOTES = frozenset({"relocalization_jump", "relocalization_return", CLOCK_RESET_EVENT, "gap"})
-
-
-# --------------------------------------------------------------------------- the estimator interface
-
-
-@dataclass(frozen=True)
-class DevicePose:
-    """A validated device pose: ``map_T_device`` at ``stamp``.
-
-    Attributes:
-        stamp: header stamp [s].
-        frame_id: the map frame (header.frame_id).
-        map_T_device: (4, 4), unit rotation.
-        event: ``estimator.validate`` stream verdict: ``ok``, ``gap``,
-            ``relocalization_jump`` or ``relocalization_return``; or
-            ``clock_reset`` (the stamps restarted more than ``CLOCK_RESET``
-            seconds back: a new stream, history no longer applies).
-    """
-
-    stamp: float
-    frame_id: str
-    map_T_device: np.ndarray
-    event: str = validate.OK
-
-
-@dataclass(frozen=True)
-class JointSample:
-    """Validated joint positions by name [rad, m] (only joints the robot model has)."""
-
-    stamp: float
-    names: tuple[str, ...]
-    positions: np.ndarray
-    event: str = validate.OK
-
-
-@dataclass(frozen=True)
-class OdomSample:
-    """Validated odometry: ``odom_T_footprint`` at ``stamp``."""
-
-    stamp: float
-    frame_id: str
-    child_frame_id: str
-    odom_T_footprint: np.ndarray
-    event: str = validate.OK
-
-
-@dataclass(frozen=True)
-class FloorSample:
-    """A floor plane in map, ``coef = [a, b, c, d]`` with a unit normal; ``stamp`` = arrival time [s]."""
-
-    stamp: float
-    coef: np.ndarray
-
-
-@dataclass(frozen=True)
-class FootprintEstimate:
-    """The answer to one device pose.
-
-    Attributes:
-        stamp: the device stamp it answers [s].
-        frame_id: the map frame.
-        map_T_footprint: (4, 4).
-        covariance_ros: (6, 6), ROS order (x, y, z, rot x, rot y, rot z), map axes.
-        calibration_changed: X changed noticeably: publish /calibration now.
-    """
-
-    stamp: float
-    frame_id: str
-    map_T_footprint: np.ndarray
-    covariance_ros: np.ndarray
-    calibration_changed: bool = False
-
-
-@dataclass(frozen=True)
-class CalibrationEstimate:
-    """The current X = mount_T_device (with drift).
-
-    Attributes:
-        stamp: the time it holds for [s] (the last device stamp; 0 before any).
-        mount_frame: the URDF link X is expressed in.
-        mount_T_device: (4, 4).
-        covariance_ros: (6, 6), ROS order (tx, ty, tz, rx, ry, rz), mount axes
-            (the layout of calib.yaml's ``covariance``).
-        timing: the clock offset and joint latency in use (``PassThroughEstimator.timing``).
-    """
-
-    stamp: float
-    mount_frame: str
-    mount_T_device: np.ndarray
-    covariance_ros: np.ndarray
-    timing: dict[str, Any] | None = None  # time_offset_s, joint_latency_s, their stds, source: /calibration's attachment
-
-
-@runtime_checkable
-class Estimator(Protocol):
-    """What the daemon drives. Every method is called from the one worker thread.
-
-    ``health()`` and ``calibration()`` are called often (several times per
-    second): keep them cheap. ``state()`` returns plain YAML-able data (dicts,
-    lists, floats, ints, strings); ``restore(state)`` takes what ``state()``
-    gave (possibly from an older run) and may raise to refuse it. Unexpected
-    exceptions from any method are counted and logged; the input is dropped
-    and the daemon goes on.
-    """
-
-    def on_device_pose(self, pose: DevicePose) -> FootprintEstimate | None:
-        """A device pose in; the footprint at its stamp out (None: no answer yet)."""
-        ...
-
-    def on_joints(self, joints: JointSample) -> None:
-        """Joint positions in."""
-        ...
-
-    def on_odom(self, odom: OdomSample) -> None:
-        """Odometry in."""
-        ...
-
-    def on_floor(self, floor: FloorSample) -> None:
-        """A floor plane in."""
-        ...
-
-    def calibration(self) -> CalibrationEstimate:
-        """The current X with its covariance."""
-        ...
-
-    def state(self) -> dict[str, Any]:
-        """What to save to resume later."""
-        ...
-
-    def restore(self, state: dict[str, Any]) -> None:
-        """Resume from a saved state."""
-        ...
-
-    def health(self) -> dict[str, Any]:
-        """Health for the status: ``state`` (ok | waiting | degraded | failed),
-        ``residuals`` (dict), ``solver_failures`` (int), anything else useful."""
-        ...
-
-
-# An estimator may also have ``close()`` (threads of its own to stop): the
-# daemon calls it last, after the final ``state()``.
-
-ESTIMATORS = ("pass-through", "online")
-
-
-def make_estimator(kind: str, config: Config, calibration: Calibration | None) -> Estimator:
-    """An estimator by name: ``pass-through`` (uncorrected, fixed X) or ``online`` (iSAM2, estimator.online)."""
-    if kind == "pass-through":
-        return PassThroughEstimator(config, calibration)
-    if kind == "online":
-        from estimator.online import OnlineEstimator  # the solver stack loads only when asked for
-
-        return OnlineEstimator(config, calibration)
-    raise ConfigError(f"--estimator: unknown estimator '{kind}' (known: {', '.join(ESTIMATORS)})")
-
-
-# --------------------------------------------------------------------------- pass-through estimator
-
-
-def matrix_from_tq(translation: Any, quat_xyzw: Any) -> np.ndarray:
-    """(4, 4) from a translation [m] and a unit quaternion xyzw (plain math: the per-pose path)."""
-    x, y, z, w = (float(v) for v in quat_xyzw)
-    out = np.empty((4, 4))
-    out[0] = (1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w), float(translation[0]))
-    out[1] = (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w), float(translation[1]))
-    out[2] = (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y), float(translation[2]))
-    out[3] = (0.0, 0.0, 0.0, 1.0)
-    return out
-
-
-def tq_from_matrix(T: np.ndarray) -> tuple[list[float], list[float]]:
-    """Translation and unit quaternion xyzw (w >= 0) of a (4, 4) rigid transform (Shepperd's method)."""
-    (m00, m01, m02, tx), (m10, m11, m12, ty), (m20, m21, m22, tz) = T[:3].tolist()
-    trace = m00 + m11 + m22
-    if trace > 0:
-        s = 2.0 * math.sqrt(trace + 1.0)
-        q = [(m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s]
-    elif m00 > m11 and m00 > m22:
-        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
-        q = [0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s]
-    elif m11 > m22:
-        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
-        q = [(m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s]
-    else:
-        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
-        q = [(m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s]
-    n = math.sqrt(sum(c * c for c in q))
-    sign = -1.0 if q[3] < 0 else 1.0
-    return [tx, ty, tz], [sign * c / n for c in q]
-
-
-def _opt_float(value: Any) -> float | None:
-    """A finite float, or None."""
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        return None
-    return v if math.isfinite(v) else None
-
-
-def _X_matrix(calibration: Calibration) -> np.ndarray:
-    return np.asarray(calibration.mount_T_device.matrix(), dtype=float)
-
-
-class PassThroughEstimator:
-    """The uncorrected footprint: ``map_T_footprint = map_T_device * X^-1 * footprint_T_mount(q)^-1``.
-
-    X is fixed: from calib.yaml, else a restored state, else the config's
-    ``extrinsic_guess`` (else identity). Joint positions are interpolated at
-    each device stamp from a short buffer (the latest value of each joint is
-    held beyond it; joints never reported stand at the config's standing pose).
-    Odometry and floor are kept but not used.
-
-    The footprint covariance is the device noise (config ``noise``) plus X's
-    covariance turned into map axes (first order, lever-arm terms left out).
-
-    Args:
-        config: the slamcal config (robot, noise, extrinsic_guess).
-        calibration: calib.yaml's content, or None.
-        robot: the robot model (built from ``config.robot`` when None).
-    """
-
-    BUFFER_SECONDS = 2.0
-
-    def __init__(self, config: Config, calibration: Calibration | None = None, robot: RobotModel | None = None) -> None:
-        self.robot = robot or RobotModel(config.robot)
-        self.mount_frame = config.robot.mount_frame
-        self._explicit = calibration is not None
-        if calibration is not None:
-            if calibration.mount_frame and calibration.mount_frame != self.mount_frame:
-                raise ConfigError(
-                    f"calibration: mount_frame '{calibration.mount_frame}' differs from the config's "
-                    f"robot.mount_frame '{self.mount_frame}'"
-                )
-            self.X = _X_matrix(calibration)
-            self.X_cov = np.asarray(calibration.covariance, dtype=float).reshape(6, 6)
-            self.source = "calibration"
-        elif config.extrinsic_guess is not None:
-            g = config.extrinsic_guess
-            self.X = poses.from_tq(np.asarray(g.translation), np.asarray(g.rotation_xyzw))
-            self.X_cov = np.diag([0.05**2] * 3 + [0.05**2] * 3)
-            self.source = "extrinsic_guess"
-        else:
-            log.warning("no --calibration and no extrinsic_guess: X = identity")
-            self.X = np.eye(4)
-            self.X_cov = np.diag([0.1**2] * 3 + [0.1**2] * 3)
-            self.source = "identity"
-        self._X_inv = poses.inverse(self.X)
-        # Robot stamps onto the device clock (CONTRACT: device - robot = time_offset); a joint state
-        # stamped u shows the joints of device time u + time_offset - joint_latency. From calib.yaml
-        # when it has them, else the config's time section.
-        # Buffers keep robot stamps as they came; ``shifts`` (one tuple, swapped at once when an
-        # online estimate changes) puts them on the device clock when they are looked up.
-        self.time_offset = float(config.time.offset)
-        self.joint_latency = float(config.time.joint_latency)
-        self.time_offset_std: float | None = None
-        self.joint_latency_std: float | None = None
-        self.timing_source = "config"
-        if calibration is not None and "time_offset" in calibration.extra:
-            extra = calibration.extra
-            self.time_offset = float(extra.get("time_offset") or 0.0)
-            self.joint_latency = float(extra.get("joint_latency") or 0.0)
-            self.time_offset_std = _opt_float(extra.get("time_offset_std"))
-            self.joint_latency_std = _opt_float(extra.get("joint_latency_std"))
-            self.timing_source = "calibration"
-        self.shifts = Shifts(self.time_offset, self.time_offset - self.joint_latency)
-        n = config.noise
-        self._device_cov = np.diag([n.device_translation**2] * 3 + [n.device_rotation**2] * 3)
-        self._joints: collections.deque[tuple[float, dict[str, float]]] = collections.deque(maxlen=1000)
-        self._latest: dict[str, float] = {}
-        self._last_joint_stamp: float | None = None
-        self._last_joint_arrival = -math.inf  # time.monotonic() of the last joint state
-        self._odom: OdomSample | None = None
-        self._floor: list[float] | None = None
-        self._last_stamp = 0.0
-        self._frame = "map"
-        self.poses = 0
-        self.restored_poses = 0
-
-    # inputs
-
-    def on_joints(self, joints: JointSample) -> None:
-        """Buffer joint positions (a clock reset empties the buffer; the latest values stay held)."""
-        if joints.event == CLOCK_RESET_EVENT:
-            self._joints.clear()
-        values = dict(zip(joints.names, (float(v) for v in joints.positions)))
-        self._latest.update(values)
-        self._last_joint_stamp = joints.stamp
-        self._last_joint_arrival = time.monotonic()
-        self._joints.append((joints.stamp, values))
-        while len(self._joints) > 2 and self._joints[0][0] < joints.stamp - self.BUFFER_SECONDS:
-            self._joints.popleft()
-
-    def on_odom(self, odom: OdomSample) -> None:
-        """Hold the latest odometry, robot stamp as it came (not used by the pass-through)."""
-        self._odom = odom
-
-    def on_floor(self, floor: FloorSample) -> None:
-        """Hold the latest floor plane (not used by the pass-through)."""
-        self._floor = [float(v) for v in floor.coef]
-
-    def joints_at(self, stamp: float) -> dict[str, float]:
-        """Joint positions at a device stamp: linear between buffered samples, else the latest held.
-
-        The buffer holds robot stamps: the one looked up is ``stamp - shifts.joints_at(stamp)``.
-        """
-        values = dict(self._latest)
-        stamp = stamp - self.shifts.joints_at(stamp)
-        buf = self._joints
-        if len(buf) >= 2 and buf[0][0] <= stamp <= buf[-1][0]:
-            # Few entries (2 s of joint states): a backward walk is fine.
-            for i in range(len(buf) - 1, 0, -1):
-                t0, a = buf[i - 1]
-                t1, b = buf[i]
-                if t0 <= stamp <= t1:
-                    f = 0.0 if t1 <= t0 else (stamp - t0) / (t1 - t0)
-                    for name, va in a.items():
-                        vb = b.get(name)
-                        values[name] = va if vb is None else va + f * (vb - va)
-                    break
-        return values
-
-    def on_device_pose(self, pose: DevicePose) -> FootprintEstimate:
-        """The uncorrected footprint at the pose's stamp."""
-        footprint_T_mount = self.robot.footprint_T_mount(self.joints_at(pose.stamp))
-        map_T_mount = pose.map_T_device @ self._X_inv
-        map_T_footprint = map_T_mount @ poses.inverse(footprint_T_mount)
-        R = map_T_mount[:3, :3]
-        J = np.zeros((6, 6))
-        J[0:3, 0:3] = R
-        J[3:6, 3:6] = R
-        cov = self._device_cov + J @ self.X_cov @ J.T
-        self.poses += 1
-        self._last_stamp = pose.stamp
-        self._frame = pose.frame_id or self._frame
-        return FootprintEstimate(pose.stamp, self._frame, map_T_footprint, cov)
-
-    def covered(self, stamp: float) -> bool:
-        """True when joint states up to a device stamp (on the device clock) have arrived.
-
-        Also True when none are coming: none ever, or none for ``JOINTS_STOPPED`` seconds (a pose
-        held back for them would only wait out the hold-back).
-        """
-        last = self._last_joint_stamp
-        if last is None or time.monotonic() - self._last_joint_arrival > JOINTS_STOPPED:
-            return True
-        return last + self.shifts.joints_at(stamp) >= stamp
-
-    def joints_age(self) -> float | None:
-        """Device time of the last pose minus that of the last joint state [s] (None: no joints yet)."""
-        if self._last_joint_stamp is None:
-            return None
-        return self._last_stamp - (self._last_joint_stamp + self.shifts.joints_at(self._last_stamp))
-
-    # outputs
-
-    def timing(self) -> dict[str, Any]:
-        """Clock offset and joint latency in use [s], their stds (None: not measured) and source."""
-        return {"time_offset_s": self.time_offset, "time_offset_std_s": self.time_offset_std,
-                "joint_latency_s": self.joint_latency, "joint_latency_std_s": self.joint_latency_std,
-                "source": self.timing_source}
-
-    def calibration(self) -> CalibrationEstimate:
-        """The fixed X and its covariance (mount axes)."""
-        return CalibrationEstimate(self._last_stamp, self.mount_frame, self.X, self.X_cov, self.timing())
-
-    def health(self) -> dict[str, Any]:
-        """``waiting`` before the first pose, ``degraded`` without joint states, else ``ok``."""
-        if self.poses == 0:
-            state = "waiting"
-        elif self._last_joint_stamp is None:
-            state = "degraded"  # no joint states: the standing pose stands in
-        else:
-            state = "ok"
-        return {
-            "state": state,
-            "kind": "pass-through (uncorrected footprint, fixed X)",
-            "x_source": self.source,
-            "poses": self.poses + self.restored_poses,
-            "time_offset_s": self.time_offset,
-            "joint_latency_s": self.joint_latency,
-            "timing": self.timing(),
-            "joints_age_s": self.joints_age(),
-            "floor": self._floor,
-            "residuals": {},
-            "solver_failures": 0,
-        }
-
-    def state(self) -> dict[str, Any]:
-        """X, its covariance, counts, the latest joints and floor."""
-        return {
-            "mount_T_device": poses.to_tq_dict(self.X),
-            "covariance": [[float(v) for v in row] for row in self.X_cov],
-            "x_source": self.source,
-            "poses": self.poses + self.restored_poses,
-            "last_stamp": self._last_stamp,
-            "map_frame": self._frame,
-            "joints": {k: float(v) for k, v in self._latest.items()},
-            "floor": self._floor,
-        }
-
-    def restore(self, state: dict[str, Any]) -> None:
-        """Resume from ``state()``'s output; all or nothing (raises on a malformed state)."""
-        X, cov, source = self.X, self.X_cov, self.source
-        if not self._explicit:  # a calib.yaml given now wins over a saved X
-            X = poses.from_tq_dict(state["mount_T_device"])
-            cov = np.asarray(state["covariance"], dtype=float).reshape(6, 6)
-            if not np.all(np.isfinite(cov)):
-                raise ValueError("covariance not finite")
-            source = f"state ({state.get('x_source', '?')})"
-        restored_poses = int(state.get("poses", 0))
-        last_stamp = float(state.get("last_stamp", 0.0))
-        frame = str(state.get("map_frame", "map"))
-        joints = state.get("joints") or {}
-        latest = {str(k): float(v) for k, v in joints.items() if self.robot.has_joint(str(k))}
-        floor = state.get("floor")
-        floor = None if floor is None else [float(v) for v in floor]
-        self.X, self.X_cov, self._X_inv, self.source = X, cov, poses.inverse(X), source
-        self.restored_poses, self._last_stamp, self._frame = restored_poses, last_stamp, frame
-        self._latest, self._floor = latest, floor
+LOUD_NOTES = frozenset({Event.JUMP, Event.RETURN, Event.CLOCK_RESET, Event.GAP})
 
 
 # --------------------------------------------------------------------------- the daemon
@@ -609,26 +193,6 @@ def default_state_file(config: Config, prefix: str) -> Path:
 
 def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}"
-
-
-def _finite(value: Any) -> Any:
-    """JSON/YAML-ready data: numpy to plain, non-finite floats to None."""
-    if isinstance(value, dict):
-        return {str(k): _finite(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _finite(value.tolist())
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        v = float(value)
-        return v if math.isfinite(v) else None
-    if isinstance(value, Path):
-        return str(value)
-    return value
 
 
 class Daemon:
@@ -907,7 +471,7 @@ class Daemon:
 
     def _handle(self, item: _Input) -> bool:
         kind, v = item.kind, item.value
-        event = validate.OK
+        event = Event.OK
         order = self._order.get(kind)
         if order is not None:
             last = order.last_stamp
@@ -929,29 +493,29 @@ class Daemon:
             else:
                 event = order.check(v.stamp)
             if kind == zio.JOINT_STATES:
-                if event == validate.DUPLICATE and set(v.names) != self._last_joint_names:
+                if event == Event.DUPLICATE and set(v.names) != self._last_joint_names:
                     # Robots that publish joint groups separately (arm, head) share
                     # stamps: a message with other joints is no duplicate.
-                    event = validate.OK
-                if event not in validate.DROPPED:
+                    event = Event.OK
+                if event not in DROPPED:
                     self._last_joint_names = set(v.names)
-            if event in validate.DROPPED:
+            if event in DROPPED:
                 self._count_event(kind, event, True, f"stamp {v.stamp:.6f} s, the stream's last {last:.6f} s")
                 return False
             self._behind.pop(kind, None)
             if reset:
-                event = CLOCK_RESET_EVENT
-            if event != validate.OK:
+                event = Event.CLOCK_RESET
+            if event != Event.OK:
                 detail = {
-                    CLOCK_RESET_EVENT: f"stamps went back from {last} to {v.stamp:.6f} s: the stream starts afresh",
-                    validate.GAP: f"nothing for {v.stamp - (last or v.stamp):.3f} s before {v.stamp:.6f} s",
+                    Event.CLOCK_RESET: f"stamps went back from {last} to {v.stamp:.6f} s: the stream starts afresh",
+                    Event.GAP: f"nothing for {v.stamp - (last or v.stamp):.3f} s before {v.stamp:.6f} s",
                 }.get(event, f"at {v.stamp:.6f} s")
                 self._count_event(kind, event, False, detail)
         with self._lock:
             self.accepted[kind] += 1
         est = self.estimator
         if kind == zio.DEVICE_POSE:
-            pose = DevicePose(v.stamp, v.frame_id, matrix_from_tq(v.translation, v.quat_xyzw), event)
+            pose = DevicePose(v.stamp, v.frame_id, poses.matrix_from_tq(v.translation, v.quat_xyzw), event)
             if self._covered is not None and (self._held or not self._call("covered", self._covered, v.stamp)):
                 self._held.append((pose, item.t_recv))  # answered by _release_held, in order
                 return False
@@ -960,7 +524,7 @@ class Daemon:
             self._call("on_joints", est.on_joints, JointSample(v.stamp, v.names, v.positions, event))
         elif kind == zio.ODOM:
             self._call("on_odom", est.on_odom, OdomSample(
-                v.stamp, v.frame_id, v.child_frame_id, matrix_from_tq(v.translation, v.quat_xyzw), event))
+                v.stamp, v.frame_id, v.child_frame_id, poses.matrix_from_tq(v.translation, v.quat_xyzw), event))
         elif kind == zio.FLOOR:
             self._call("on_floor", est.on_floor, FloorSample(time.time(), v.coef))
         return False
@@ -993,7 +557,7 @@ class Daemon:
             cov = np.asarray(answer.covariance_ros, dtype=float).reshape(6, 6)
             if not (np.isfinite(T).all() and np.isfinite(cov).all()):
                 raise ValueError("map_T_footprint or its covariance not finite")
-            t, q = tq_from_matrix(T)
+            t, q = poses.tq_from_matrix(T)
             payload = msgs.encode_pose_with_covariance(answer.stamp, answer.frame_id, t, q, cov)
         except Exception as exc:  # noqa: BLE001 - a bad answer is the estimator's error
             with self._lock:
@@ -1019,7 +583,7 @@ class Daemon:
                 raise ValueError("X or its covariance not finite")
             t, q = poses.to_tq(X)
             payload = msgs.encode_pose_with_covariance(cal.stamp, cal.mount_frame, t, q, cov)
-            attachment = None if cal.timing is None else json.dumps(_finite(cal.timing)).encode()
+            attachment = None if cal.timing is None else json.dumps(to_plain(cal.timing, nonfinite_as_none=True)).encode()
         except Exception as exc:  # noqa: BLE001
             with self._lock:
                 self.estimator_errors["calibration"] += 1
@@ -1075,7 +639,7 @@ class Daemon:
             calibration = {"mount_frame": cal.mount_frame, "translation": t, "rotation_xyzw": q,
                            "std": dict(zip(("tx", "ty", "tz", "rx", "ry", "rz"), std)),
                            "timing": cal.timing}
-        return _finite({
+        return to_plain({
             "stamp": time.time(),
             "uptime_s": round(now - self.started, 3),
             "prefix": self.keys.prefix,
@@ -1105,7 +669,7 @@ class Daemon:
             "state_saves": self.state_saves,
             "state_errors": self.state_errors,
             "restored": self.restored,
-        })
+        }, nonfinite_as_none=True)
 
     def publish_status(self) -> dict[str, Any]:
         """Publish one status message (and return it)."""
@@ -1130,7 +694,7 @@ class Daemon:
             "saved_at": time.time(),
             "prefix": self.keys.prefix,
             "estimator": type(self.estimator).__name__,
-            "state": _finite(state),
+            "state": to_plain(state, nonfinite_as_none=True),
         }
         try:
             atomic_write_text(self.state_file, yaml.safe_dump(doc, sort_keys=False))
@@ -1203,14 +767,13 @@ class Daemon:
 
 def run_daemon(
     config: Config,
+    estimator: Estimator,
     *,
-    calibration: str | Path | Calibration | None = None,
     prefix: str | None = None,
     connect: tuple[str, ...] | list[str] = (),
     listen: tuple[str, ...] | list[str] = (),
     state_file: str | Path | None = None,
     stop_event: threading.Event | None = None,
-    estimator: Estimator | None = None,
     ready: threading.Event | None = None,
     zsession: zenoh.Session | None = None,
 ) -> DaemonReport:
@@ -1218,26 +781,21 @@ def run_daemon(
 
     Args:
         config: the slamcal config (robot, daemon, zenoh, validation, noise).
-        calibration: calib.yaml (a path or its content); None: the estimator's default.
+        estimator: the estimator to drive (``wire.run.make_estimator`` builds one by name).
         prefix: key prefix (default ``config.daemon.prefix``).
         connect, listen: Zenoh endpoints added to the config's.
         state_file: where the state is saved and restored (default
             ``default_state_file``); pass ``""`` for no state file.
         stop_event: set it to stop (the state is saved first).
-        estimator: the estimator to drive (default: ``PassThroughEstimator``).
         ready: set once subscribed (inputs are being received).
         zsession: an open Zenoh session to use (not closed at the end).
 
     Raises:
-        ConfigError: bad prefix, endpoints, calibration file or robot model.
+        ConfigError: bad prefix, endpoints or robot model.
     """
     stop_event = stop_event or threading.Event()
     prefix = config.daemon.prefix if prefix is None else prefix
     keys = zio.Keys(zio.check_prefix(prefix, "prefix"))
-    if isinstance(calibration, (str, Path)):
-        calibration = read_calibration(calibration)
-    if estimator is None:
-        estimator = PassThroughEstimator(config, calibration)
     if state_file is None:
         path: Path | None = default_state_file(config, keys.prefix)
     else:
@@ -1307,50 +865,4 @@ def _serve(config: Config, estimator: Estimator, keys: zio.Keys, path: Path | No
     return report
 
 
-# --------------------------------------------------------------------------- CLI
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``slamcal run``."""
-    add_common_arguments(parser)
-    parser.add_argument("--calibration", type=Path, help="calib.yaml (default: the state file's X, else extrinsic_guess)")
-    parser.add_argument("--state-file", type=Path, help="state file (default: daemon.state_file, else <prefix>.state.yaml)")
-    parser.add_argument("--estimator", choices=ESTIMATORS, default="online",
-                        help="pass-through: the uncorrected footprint with a fixed X; online: iSAM2 with drift "
-                             "(default online)")
-    parser.add_argument("--hold-back", type=float, metavar="S",
-                        help="a device pose waits up to S seconds for the joint states of its corrected time "
-                             "(joints that lag arrive late; default daemon.hold_back, 0: answer at once)")
-
-
-def main(args: argparse.Namespace) -> int:
-    """``slamcal run``."""
-    if args.config is None:
-        raise ConfigError("slamcal run needs --config (the robot's URDF and frames)")
-    config = config_from_args(args)
-    if getattr(args, "hold_back", None) is not None:
-        if not (math.isfinite(args.hold_back) and 0.0 <= args.hold_back <= 10.0):
-            raise ConfigError(f"--hold-back: expected 0 to 10 s, got {args.hold_back}")
-        config = dataclasses.replace(config, daemon=dataclasses.replace(config.daemon, hold_back=args.hold_back))
-    keys = keys_from_args(args, config)
-    stop = threading.Event()
-    install_stop_handlers(stop)
-    calibration = read_calibration(args.calibration) if args.calibration is not None else None
-    estimator = make_estimator(args.estimator, config, calibration)
-    report = run_daemon(config, calibration=calibration, prefix=keys.prefix, connect=args.connect,
-                        listen=args.listen, state_file=args.state_file, stop_event=stop, estimator=estimator)
-    for kind, counts in sorted(report.inputs.items()):
-        print(f"{keys.key(kind)}: {counts.get('received', 0)} received, {counts.get('accepted', 0)} accepted, "
-              f"{counts.get('rejected', 0)} rejected")
-    for kind, n in sorted(report.outputs.items()):
-        print(f"{keys.key(kind)}: {n} published")
-    if report.state_file is not None:
-        print(f"state: {report.state_file} ({report.state_saves} saves)")
-    return 0
-
-
-__all__ = [
-    "CalibrationEstimate", "Daemon", "DaemonReport", "DevicePose", "Estimator", "FloorSample", "FootprintEstimate",
-    "JointSample", "OdomSample", "PassThroughEstimator", "add_arguments", "default_state_file", "main",
-    "make_estimator", "run_daemon",
-]
+__all__ = ["Daemon", "DaemonReport", "default_state_file", "run_daemon"]

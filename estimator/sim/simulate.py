@@ -62,12 +62,13 @@ import pinocchio as pin
 import yaml
 from scipy.spatial.transform import Rotation
 
-from estimator import poses
-from estimator.trajectories import read_tum
-from estimator.bagio import SessionWriter
+from estimator.core import poses
+from estimator.core.plain import to_plain
+from estimator.io.trajectories import read_tum
+from estimator.io.bags import SessionWriter
 from estimator.config import Config
 from estimator.errors import ConfigError, InputError, SessionError
-from estimator.kinematics import RobotModel
+from estimator.core.kinematics import RobotModel
 
 log = logging.getLogger(__name__)
 
@@ -669,17 +670,6 @@ def _transform(rotvec: np.ndarray, translation: np.ndarray) -> np.ndarray:
     return T
 
 
-def _plain(value: Any) -> Any:
-    """YAML-ready data: numpy scalars and arrays as Python numbers and lists."""
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple, np.ndarray)):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
-
-
 def _tq_dict(T: np.ndarray) -> dict[str, list[float]]:
     t, q = poses.to_tq(T)
     return {"translation": [float(v) for v in t], "rotation_xyzw": [float(v) for v in q]}
@@ -928,7 +918,7 @@ def write_session(robot: str, scenario: str, seed: int, out: str | Path, options
         (scratch / "truth" / "extrinsic.yaml").write_text(yaml.safe_dump(ext_doc, sort_keys=False, default_flow_style=None))
         _write_tum(scratch / "truth" / "extrinsic.tum", np.array(kept), mount_T_device[index])
         _write_tum(scratch / "truth" / "footprint.tum", np.array(kept), map_T_footprint[index])
-        (scratch / "truth" / "scenario.yaml").write_text(yaml.safe_dump(_plain(scenario_doc), sort_keys=False, default_flow_style=None))
+        (scratch / "truth" / "scenario.yaml").write_text(yaml.safe_dump(to_plain(scenario_doc), sort_keys=False, default_flow_style=None))
         if scenario == "swing":
             wrong = X0 @ _transform(supplied_rot_dir * math.radians(1.0), supplied_trans_dir * 0.005)
             (scratch / "calibration_supplied.yaml").write_text(_supplied_yaml(rob.model.mount_frame, wrong))

@@ -1,4 +1,4 @@
-"""Plain pose trajectories (TUM, CSV) in and out, and `slamcal import`.
+"""Plain pose trajectories (TUM, CSV, OpenCV station pairs) in and out, and two of them as a session.
 
 Two formats, one pose per line, stamps in seconds, metres, quaternion xyzw:
 
@@ -10,7 +10,7 @@ Two formats, one pose per line, stamps in seconds, metres, quaternion xyzw:
   and ``T2_i`` (device) of static stations i, no stamps (CamOdoCal's
   ``TransformPairsInput.yml``); station i gets the stamp i seconds.
 
-``slamcal import`` turns two of them, the mount's (``T_odom_mount``) and the
+``import_trajectories`` (the ``slamcal import`` command is ``timing.importing``) turns two of them, the mount's (``T_odom_mount``) and the
 device's (``T_map_device``), into a session that ``slamcal calibrate`` reads:
 ``DIR/session`` (rosbag2 MCAP: ``/device/pose`` in frame ``map``,
 ``/mount/pose`` in frame ``odom``) and ``DIR/config.yaml`` (no robot.urdf).
@@ -20,22 +20,20 @@ both are counted and reported.
 
 from __future__ import annotations
 
-import argparse
 import logging
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-from estimator import poses
-from estimator import validate
-from estimator.bagio import SessionWriter
+from estimator.core import poses
+from estimator.core.files import atomic_write_text
+from estimator.io import validate
+from estimator.io.bags import SessionWriter
 from estimator.config import Config, TopicsConfig, ValidationConfig
 from estimator.errors import InputError, SessionError
-from estimator.messages import PoseValue
-from estimator.samples import InputReport
+from estimator.io.messages import PoseValue
+from estimator.core.samples import InputReport
 
 log = logging.getLogger(__name__)
 
@@ -123,7 +121,7 @@ def _parse_rows(path: Path, fmt: str, role: str = "mount") -> tuple[np.ndarray, 
     return np.array(rows), np.array(lines)
 
 
-def _load(path: Path, fmt: str, report: InputReport | None,
+def read_rows(path: Path, fmt: str, report: InputReport | None,
           config: ValidationConfig | None, role: str = "mount") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Stamps (N,), translations (N, 3) and unit quaternions xyzw (N, 4), sorted and unique."""
     config = config or ValidationConfig()
@@ -172,7 +170,7 @@ def read_trajectory(
         InputError: a line that is not 8 finite numbers, or a quaternion that
             is zero or too far from unit length (naming the file and line).
     """
-    stamps, t, q = _load(Path(path), fmt, report, config)
+    stamps, t, q = read_rows(Path(path), fmt, report, config)
     return stamps, poses.from_tq(t, q).reshape(-1, 4, 4)
 
 
@@ -212,20 +210,8 @@ def write_tum(path: str | Path, stamps: np.ndarray, T: np.ndarray, header: str =
     out = [f"# {line}\n" for line in header.splitlines()]
     table = np.column_stack([stamps, t, q]).tolist()
     out.extend(" ".join(map(repr, row)) + "\n" for row in table)
-    _atomic_write(path, "".join(out))
+    atomic_write_text(path, "".join(out))
     return path
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def import_trajectories(
@@ -243,7 +229,7 @@ def import_trajectories(
         report: filled with the rows sorted, de-duplicated or normalised.
         time_offset: device clock minus mount clock [s] (calib.yaml's ``time_offset``):
             the mount stamps are written plus this, on the device clock. 0: as they are
-            (``slamcal calibrate`` finds the offset itself); see ``estimate_import_offset``.
+            (``slamcal calibrate`` finds the offset itself); see ``timing.importing.estimate_import_offset``.
 
     Returns:
         The session folder.
@@ -260,8 +246,8 @@ def import_trajectories(
         for existing in (session, config_path):
             if existing.exists():
                 raise SessionError(f"{existing} exists already (use --force to replace it)")
-    mount_stamps, mount_t, mount_q = _load(mount, fmt, report, None, "mount")
-    device_stamps, device_t, device_q = _load(device, fmt, report, None, "device")
+    mount_stamps, mount_t, mount_q = read_rows(mount, fmt, report, None, "mount")
+    device_stamps, device_t, device_q = read_rows(device, fmt, report, None, "device")
     mount_stamps = mount_stamps + float(time_offset)
     topics = TopicsConfig()
     out.mkdir(parents=True, exist_ok=True)
@@ -286,69 +272,10 @@ def import_trajectories(
         # Static stations one second apart: neither a gap nor a jump between them.
         text += "# Static stations (stamp = station number, s): gaps and jump checks relaxed.\n"
         body["validation"] = {"max_gap": 1.5, "jump_speed": 1.0e6, "jump_angular_speed": 1.0e6}
-    _atomic_write(config_path, text + yaml.safe_dump(body, sort_keys=False))
+    atomic_write_text(config_path, text + yaml.safe_dump(body, sort_keys=False))
     Config.from_yaml(config_path)  # what we wrote must read back
     log.info("imported %d mount and %d device poses into %s", len(mount_stamps), len(device_stamps), session)
     return session
 
 
-def estimate_import_offset(mount: str | Path, device: str | Path, fmt: str, max_offset: float = 7200.0):
-    """The clock offset (device minus mount clock) between two trajectory files, from their rotations.
-
-    Returns:
-        ``estimator.timesync.OffsetEstimate`` (``accepted`` false when the motion cannot tell).
-    """
-    from estimator.config import TimeConfig
-    from estimator.timesync import estimate_time_offset
-
-    m_stamps, _, m_q = _load(Path(mount), fmt, None, None, "mount")
-    d_stamps, _, d_q = _load(Path(device), fmt, None, None, "device")
-    return estimate_time_offset(d_stamps, d_q, m_stamps, m_q, TimeConfig(max_offset=max_offset))
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of `slamcal import`."""
-    parser.add_argument("--mount", required=True, type=Path, help="T_odom_mount poses of the mount (robot side)")
-    parser.add_argument("--device", required=True, type=Path, help="T_map_device poses of the SLAM device")
-    parser.add_argument("--format", choices=FORMATS, default=None,
-                        help="tum (stamp tx ty tz qx qy qz qw), csv (t, x, y, z, qx, qy, qz, qw, no header) or"
-                             " opencv (YAML station pairs: T1_i for --mount, T2_i for --device; give the same file"
-                             " twice); default: csv for .csv, opencv for .yml, else tum")
-    parser.add_argument("--out", required=True, type=Path, help="folder for session/ and config.yaml")
-    parser.add_argument("--force", action="store_true", help="replace an existing session and config")
-    parser.add_argument("--time-offset", default=None, metavar="S|auto",
-                        help="device clock minus mount clock [s]: the mount stamps are written on the device clock;"
-                             " 'auto' finds it from the rotations (+-2 h); default: stamps as they are"
-                             " (slamcal calibrate finds the offset itself)")
-
-
-def main(args: argparse.Namespace) -> int:
-    """`slamcal import`: print what was written and what was fixed on the way."""
-    suffix = args.mount.suffix.lower()
-    fmt = args.format or {".csv": "csv", ".yml": "opencv", ".yaml": "opencv"}.get(suffix, "tum")
-    report = InputReport()
-    offset = 0.0
-    if args.time_offset is not None:
-        if args.time_offset == "auto":
-            est = estimate_import_offset(args.mount, args.device, fmt)
-            if not est.accepted:
-                raise InputError(f"--time-offset auto: {est.reason}; give the offset in seconds")
-            offset = est.time_offset
-            print(f"time offset (device - mount clock): {offset:+.4f} s +- {est.std * 1e3:.2f} ms "
-                  f"(rotation-speed correlation {est.correlation:.2f}); mount stamps shifted by it")
-        else:
-            try:
-                offset = float(args.time_offset)
-            except ValueError:
-                raise InputError(f"--time-offset: expected seconds or 'auto', got {args.time_offset!r}") from None
-            if not np.isfinite(offset):
-                raise InputError(f"--time-offset: expected a finite number, got {args.time_offset!r}")
-    session = import_trajectories(args.mount, args.device, fmt, args.out, force=args.force, report=report,
-                                  time_offset=offset)
-    print(f"wrote {session} and {args.out / 'config.yaml'}")
-    for path in (args.mount, args.device):
-        fixed = {reason: report.count(reason, str(path))
-                 for reason in ("out_of_order", "duplicate_stamp", "quaternion_normalised")}
-        notes = ", ".join(f"{n} {reason.replace('_', ' ')}" for reason, n in fixed.items() if n)
-        print(f"  {path}: {notes or 'nothing to fix'}")
-    return 0
+__all__ = ["FORMATS", "import_trajectories", "read_rows", "read_trajectory", "read_tum", "write_tum"]

@@ -13,7 +13,7 @@ from types import TracebackType
 import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 
-from estimator import messages as msgs
+from estimator.io import messages as msgs
 from estimator.errors import SessionError
 
 

@@ -1,6 +1,6 @@
 """The daemon's estimator: X with drift, a fixed-lag smoother, an answer for every device pose.
 
-``OnlineEstimator`` implements ``estimator.daemon.Estimator``. Two paths:
+``OnlineEstimator`` implements ``estimator.wire.daemon.Estimator``. Two paths:
 
 - the answer path (``on_device_pose``): kinematics at the device stamp, the
   latest estimate of X, the per-frame floor alignment about the mount origin
@@ -13,7 +13,7 @@
 - the solve path (``solve``): the keyframes chosen on the answer path (one
   every ``daemon.keyframe_interval`` s) go into an
   ``IncrementalFixedLagSmoother`` (iSAM2) keeping ``daemon.lag`` seconds of
-  keyframes, with the factors of ``estimator.graph``. The new estimate
+  keyframes, with the factors of ``estimator.solve.graph``. The new estimate
   replaces the old one in one assignment, so the answer path always sees a
   consistent (X, covariance) pair.
 
@@ -60,25 +60,24 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from estimator import graph as g
-from estimator import poses
-from estimator import validate
-from estimator.calibration_io import Calibration, covariance_in_mount_axes
 from estimator.config import Config
-from estimator.daemon import (
-    CLOCK_RESET_EVENT,
+from estimator.core import poses
+from estimator.core.calibration import Calibration, covariance_in_mount_axes
+from estimator.core.events import Event
+from estimator.core.interface import (
     CalibrationEstimate,
     DevicePose,
     FloorSample,
     FootprintEstimate,
     JointSample,
     OdomSample,
-    PassThroughEstimator,
 )
+from estimator.core.kinematics import RobotModel
+from estimator.core.samples import Samples
 from estimator.errors import SessionError
-from estimator.kinematics import RobotModel
-from estimator.online_timing import OnlineTiming, Shifts
-from estimator.samples import Samples
+from estimator.solve import graph as g
+from estimator.solve.passthrough import PassThroughEstimator
+from estimator.timing.online import OnlineTiming, Shifts
 
 log = logging.getLogger(__name__)
 
@@ -133,7 +132,7 @@ class OnlineEstimator(PassThroughEstimator):
         aligned: the inputs are on the device clock already (``run_online`` on
             aligned ``Samples``): no shifts, no online timing. Else robot stamps
             are shifted by calib.yaml's ``time_offset`` / ``joint_latency``,
-            which ``estimator.online_timing`` keeps refining (``time.online``).
+            which ``estimator.timing.online`` keeps refining (``time.online``).
     """
 
     def __init__(
@@ -256,7 +255,7 @@ class OnlineEstimator(PassThroughEstimator):
     def on_joints(self, joints: JointSample) -> None:
         """Joint positions in (buffered at their robot stamps; also kept for the online timing)."""
         super().on_joints(joints)
-        if joints.event == CLOCK_RESET_EVENT:
+        if joints.event == Event.CLOCK_RESET:
             self.clock.restart("joints")
         self.clock.add_joints(float(joints.stamp), self._latest)
 
@@ -265,7 +264,7 @@ class OnlineEstimator(PassThroughEstimator):
     def on_odom(self, odom: OdomSample) -> None:
         """Odometry in: ``odom_T_footprint``, buffered like the joints (interpolated at keyframes)."""
         super().on_odom(odom)
-        if odom.event == CLOCK_RESET_EVENT:
+        if odom.event == Event.CLOCK_RESET:
             self.clock.restart("odom")
         T = np.asarray(odom.odom_T_footprint, dtype=float)
         self.clock.add_odom(float(odom.stamp), T[:3, :3])
@@ -316,10 +315,10 @@ class OnlineEstimator(PassThroughEstimator):
         stamp = float(pose.stamp)
         map_T_device = np.asarray(pose.map_T_device, dtype=float)
         F = self.robot.footprint_T_mount(self.joints_at(stamp))
-        if pose.event != validate.OK:
+        if pose.event != Event.OK:
             self._segment += 1
-            if pose.event != validate.GAP:  # a relocalization or a clock reset: the window starts over
-                self.clock.restart("device", clock_reset=pose.event == CLOCK_RESET_EVENT)
+            if pose.event != Event.GAP:  # a relocalization or a clock reset: the window starts over
+                self.clock.restart("device", clock_reset=pose.event == Event.CLOCK_RESET)
                 self.shifts = self.clock.shifts
         self.clock.add_device(stamp, map_T_device[:3, :3])
         rate = 0.0
@@ -712,7 +711,7 @@ def run_online(
             if last_floor is None or not np.array_equal(plane, last_floor):
                 est.on_floor(FloorSample(stamp, plane))
                 last_floor = plane
-        event = validate.OK if k == 0 or seg[k] == seg[k - 1] else validate.GAP
+        event = Event.OK if k == 0 or seg[k] == seg[k - 1] else Event.GAP
         answer = est.on_device_pose(DevicePose(stamp, samples.map_frame, samples.map_T_device[k], event))
         out[k] = answer.map_T_footprint
         covs[k] = answer.covariance_ros

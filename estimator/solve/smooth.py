@@ -1,6 +1,6 @@
 """Offline smoothing (`slamcal smooth`): the corrected footprint trajectory of a whole session.
 
-The daemon's graph (``estimator.graph``: X per keyframe with a random walk,
+The daemon's graph (``estimator.solve.graph``: X per keyframe with a random walk,
 hand-eye motion and floor-contact factors, the calib.yaml prior) solved in
 one batch over the whole session (Levenberg-Marquardt), so every keyframe
 sees its past and its future. Then, per device pose, vectorised:
@@ -39,16 +39,17 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from estimator import graph as g
-from estimator import poses
-from estimator.bagio import SessionWriter
-from estimator.calibration_io import Calibration, covariance_in_mount_axes, read_calibration
+from estimator.solve import graph as g
+from estimator.core import poses
+from estimator.io.bags import SessionWriter
+from estimator.core.calibration import Calibration, covariance_in_mount_axes
+from estimator.io.calibfile import read_calibration
 from estimator.config import Config
 from estimator.errors import ConfigError, SessionError
-from estimator.kinematics import RobotModel
+from estimator.core.kinematics import RobotModel
 from estimator.progress import ProgressBar, ProgressFn
-from estimator.samples import Samples
-from estimator.trajectories import write_tum
+from estimator.core.samples import Samples
+from estimator.io.trajectories import write_tum
 
 log = logging.getLogger(__name__)
 
@@ -340,8 +341,8 @@ def read_timed_session(path: str | Path, config: Config, robot: RobotModel,
     """
     import dataclasses
 
-    from estimator.session import align, read_streams
-    from estimator.timesync import estimate_timing, timing_from_calibration
+    from estimator.io.session import align, read_streams
+    from estimator.timing.timesync import estimate_timing, timing_from_calibration
 
     if calibration is not None and "time_offset" in calibration.extra:
         known = timing_from_calibration(calibration)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import logging
+import socket
 import threading
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -32,7 +33,7 @@ from dataclasses import dataclass
 import zenoh
 import zenoh.ext
 
-from estimator import messages as msgs
+from estimator.io import messages as msgs
 from estimator.config import TopicsConfig, ZenohConfig
 from estimator.errors import ConfigError
 
@@ -256,6 +257,13 @@ def open_session(
     except zenoh.ZError as exc:
         eps = ", ".join([*(config.connect if config else ()), *connect, *(config.listen if config else ()), *listen])
         raise ConfigError(f"cannot open a Zenoh session ({eps or 'no endpoints'}): {' '.join(str(exc).split())[:200]}") from None
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that nothing listens on now (for a loopback endpoint ``tcp/<host>:<port>``)."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
 
 
 def close_quietly(*entities: object) -> None:

@@ -30,21 +30,17 @@ import gtsam
 import numpy as np
 
 import factors
-from estimator import poses
-from estimator.calibration_io import (
-    PARAMETERS,
-    Calibration,
-    covariance_in_mount_axes,
-    write_calibration,
-)
+from estimator.core import poses
+from estimator.core.calibration import Calibration, PARAMETERS, covariance_in_mount_axes
+from estimator.io.calibfile import write_calibration
 from estimator.config import Config
 from estimator.errors import CalibrationError, UndeterminedError
-from estimator.samples import Samples
+from estimator.core.samples import Samples
 from factors.world import world_error, world_factor
 
 if TYPE_CHECKING:
-    from estimator.kinematics import RobotModel
-    from estimator.timesync import Timing
+    from estimator.core.kinematics import RobotModel
+    from estimator.timing.timesync import Timing
 
 log = logging.getLogger(__name__)
 
@@ -719,7 +715,7 @@ def observability(X: gtsam.Pose3, terms: _Terms) -> dict[str, str]:
 def calibrate_session(path: str | Path, config: Config, robot: RobotModel | None = None) -> CalibrationResult:
     """Read a session, find its clock offset and joint latency, align it with them, and calibrate.
 
-    The timing search (``estimator.timesync.estimate_timing``) always runs
+    The timing search (``estimator.timing.timesync.estimate_timing``) always runs
     when ``config.time.estimate`` is on; when the motion cannot tell, the
     configured values (default 0: synchronised) stay, and calib.yaml says so
     (``time_sync``). ``time_offset`` (device minus robot clock [s]),
@@ -729,8 +725,8 @@ def calibrate_session(path: str | Path, config: Config, robot: RobotModel | None
         SessionError: unreadable session, or no device pose inside the robot streams at the found timing.
         CalibrationError: too few informative motions.
     """
-    from estimator.session import align, read_streams
-    from estimator.timesync import estimate_timing
+    from estimator.io.session import align, read_streams
+    from estimator.timing.timesync import estimate_timing
 
     start = time.perf_counter()
     streams = read_streams(path, config, robot)
@@ -746,9 +742,9 @@ def calibrate(samples: Samples, config: Config, timing: Timing | None = None) ->
     """Estimate X = mount_T_device from a session's motions (and floor).
 
     Args:
-        samples: aligned samples (``estimator.session.read_session`` / ``align``).
+        samples: aligned samples (``estimator.io.session.read_session`` / ``align``).
         config: the slamcal config.
-        timing: the ``estimator.timesync.Timing`` the samples were aligned with
+        timing: the ``estimator.timing.timesync.Timing`` the samples were aligned with
             (its keys go into calib.yaml: ``time_offset``, ``joint_latency``, ...).
 
     Raises:
@@ -822,7 +818,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """`slamcal calibrate SESSION --config C --out calib.yaml`."""
-    from estimator.kinematics import RobotModel
+    from estimator.core.kinematics import RobotModel
 
     config = Config.from_yaml(args.config)
     robot = RobotModel(config.robot) if config.robot.urdf is not None else None

@@ -41,13 +41,13 @@ import gtsam
 import numpy as np
 
 import factors
-from estimator import poses
-from estimator.calibration_io import PARAMETERS, Calibration
+from estimator.core import poses
+from estimator.core.calibration import Calibration, PARAMETERS
 from estimator.config import Config
 from factors._lie import tangent_basis
 
 # The mount pose from encoders: a few joints of noise `joint_position`, with
-# lever arms of a few decimetres (as estimator.calibrate models it).
+# lever arms of a few decimetres (as estimator.solve.calibrate models it).
 JOINT_LEVER = 0.3  # m
 # Uncertainty of the joint stamps relative to the device stamps [s]: a joint
 # reading this far off its stamp is a mount error of `speed * MOUNT_TIMING_SIGMA`.

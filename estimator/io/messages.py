@@ -1,7 +1,7 @@
 """ROS 2 messages of the contract, as CDR bytes and as plain numpy values.
 
 One place turns messages into values and back, for session files and Zenoh
-alike. Decoding here does not validate: ``estimator.validate`` does, so that
+alike. Decoding here does not validate: ``estimator.io.validate`` does, so that
 bag readers and the daemon reject the same things for the same reasons.
 """
 

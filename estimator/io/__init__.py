@@ -1,0 +1,9 @@
+"""The input and output boundary: files and messages in, validated values out.
+
+ROS 2 messages (CDR), per-message validation, session files (any bag) to
+``Samples``, calib.yaml, rosbag2 writing (all of it), plain trajectory
+formats (TUM, CSV, OpenCV station pairs).
+
+May import: ``core``, ``estimator.config``, ``estimator.errors``,
+``estimator.progress``. Nothing above (timing, solve, wire, sim).
+"""
