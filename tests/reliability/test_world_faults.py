@@ -228,6 +228,7 @@ HAMMER = textwrap.dedent("""
     from estimator.wire import daemon as dm
     from estimator.wire import zenoh_io as zio
     from estimator.config import Config
+    from estimator.solve.passthrough import PassThroughEstimator
 
     config = Config.from_yaml(sys.argv[1])
     path = Path(sys.argv[2])
