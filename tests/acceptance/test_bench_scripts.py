@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import importlib.util
 import re
-from pathlib import Path
 
 import pytest
 
-SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+from tests.support.paths import ROOT
+
+SCRIPTS = ROOT / "scripts"
 
 # Small arguments per script (a few seconds each); what each must print.
 SMALL = {
@@ -28,7 +29,7 @@ def load(name: str):
 @pytest.mark.parametrize("name", sorted(p.stem for p in SCRIPTS.glob("bench_*.py")))
 def test_bench_script_runs_small_and_prints_its_ratio(name, tmp_path, capsys):
     if name not in SMALL:
-        pytest.fail(f"scripts/{name}.py: no small arguments known: add them to SMALL in tests/test_bench_scripts.py")
+        pytest.fail(f"scripts/{name}.py: no small arguments known: add them to SMALL in tests/acceptance/test_bench_scripts.py")
     argv, expected = SMALL[name]
     module = load(name)
     assert module.main([*argv, "--out", str(tmp_path)]) in (0, None)

@@ -12,11 +12,9 @@ from estimator.solve.calibrate import calibrate
 from estimator.config import Config
 from estimator.io.session import read_session
 from estimator.io.trajectories import import_trajectories
+from tests.support.paths import REAL_DATA
 
-# shared/ lies beside the checkout (here and in CI's fresh clone).
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
-if not REAL.is_dir():
-    REAL = Path("/work/shared/data/real")
+REAL = REAL_DATA  # shared/data/real beside the checkout
 
 
 def _calibrate(mount: Path, device: Path, fmt: str, out: Path):

@@ -33,9 +33,9 @@ from estimator.config import Config
 from estimator.core.kinematics import RobotModel
 from estimator.io.session import read_session
 from estimator.sim.simulate import load_truth
-from tests.test_daemon import NO_SCOUTING, Client, free_port, running_daemon
-
-ROOT = Path(__file__).resolve().parents[1]
+from estimator.wire.zenoh_io import free_port
+from tests.support.daemon import NO_SCOUTING, RawClient, running_daemon
+from tests.support.paths import ROOT
 
 
 def _replay_into_daemon(folder: Path, config: Config, calibration_path: Path, tmp_path: Path, rate: float):
@@ -43,7 +43,7 @@ def _replay_into_daemon(folder: Path, config: Config, calibration_path: Path, tm
     calibration = read_calibration(calibration_path)
     estimator = make_estimator("online", config, calibration)
     with running_daemon(config, tmp_path, estimator=estimator) as (endpoint, keys, _):
-        client = Client(endpoint, keys)
+        client = RawClient(endpoint, keys)
         try:
             result = zt.replay(folder / "session", keys, rate, client.session, wait_subscribers=5.0)
             answers = [client.footprint(timeout=10.0)[1] for _ in range(result.counts["device/pose"])]
@@ -84,7 +84,7 @@ def test_swing_through_the_daemon_with_a_wrong_calibration(simulated, tmp_path: 
     assert status["solver_failures"] == 0
     # Issue 7's bound for the daemon on the lagging swing (< 3 cm) is asserted where the daemon
     # holds each pose back for the joints of its corrected time (daemon.hold_back, 5.7 mm there:
-    # tests/test_online_timing.py). Answering at once, as here, the latest joints stand in: 2.4 cm
+    # tests/timing/test_online_timing.py). Answering at once, as here, the latest joints stand in: 2.4 cm
     # on a quiet machine, more when joint states reach the worker late under load.
     print(f"\nswing daemon max {100 * error.max():.2f} cm at {stamps[int(np.argmax(error))]:.2f} s, "
           f"RMS {100 * math.sqrt(np.mean(error**2)):.2f} cm")
@@ -117,14 +117,14 @@ def _start_run(config_path: Path, calibration: Path, port: int, state_file: Path
         cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _connect(proc: subprocess.Popen, port: int, keys: zio.Keys) -> Client:
+def _connect(proc: subprocess.Popen, port: int, keys: zio.Keys) -> RawClient:
     deadline = time.monotonic() + 30
     while True:
         assert proc.poll() is None, proc.communicate()
         assert time.monotonic() < deadline, "the daemon never came up"
         with socket.socket() as s:
             if s.connect_ex(("127.0.0.1", port)) == 0:
-                return Client(f"tcp/127.0.0.1:{port}", keys)
+                return RawClient(f"tcp/127.0.0.1:{port}", keys)
         time.sleep(0.05)
 
 

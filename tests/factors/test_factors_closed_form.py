@@ -8,7 +8,7 @@ from factors import (
     translation_direction_pairs,
     translation_from_rotations,
 )
-from factors_testutil import footprint_on_plane, random_pose, random_rot, random_unit
+from tests.support.random_poses import footprint_on_plane, random_pose, random_rot, random_unit
 
 ATOL = 1e-9
 

@@ -11,7 +11,7 @@ from factors import (
     floor_factor_corrected,
     tangent_basis,
 )
-from factors_testutil import footprint_on_plane, random_pose, random_rot, random_unit, tilted_normal
+from tests.support.random_poses import footprint_on_plane, random_pose, random_rot, random_unit, tilted_normal
 
 JAC_ATOL = 1e-7
 

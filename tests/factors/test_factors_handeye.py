@@ -11,7 +11,7 @@ from factors import (
     motion_covariance,
     motion_noise,
 )
-from factors_testutil import random_pose
+from tests.support.random_poses import random_pose
 
 JAC_ATOL = 1e-7
 

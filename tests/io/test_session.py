@@ -26,6 +26,7 @@ from estimator.errors import SessionError
 from estimator.core.kinematics import RobotModel
 from estimator.io.session import read_session
 from estimator.sim.simulate import load_truth
+from tests.support.paths import ROOT
 
 ROS1 = get_typestore(Stores.ROS1_NOETIC)
 
@@ -510,7 +511,7 @@ def test_relocalization_excursion_dropped_and_returned(faults_read):
 def test_100k_device_poses_in_seconds(tmp_path):
     """100k device poses (55 min at 30 Hz) with joints at 10 Hz, on Pepper."""
     n = 100_000
-    config = Config.from_dict({"robot": {"urdf": str(Path(__file__).parents[1] / "config/robots/pepper.urdf"),
+    config = Config.from_dict({"robot": {"urdf": str(ROOT / "config/robots/pepper.urdf"),
                                          "mount_frame": "Head", "footprint_frame": "base_footprint"}})
     path = tmp_path / "big"
     with SessionWriter(path) as w:

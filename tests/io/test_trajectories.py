@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,10 +15,9 @@ from estimator.errors import InputError, SessionError
 from estimator.core.samples import InputReport
 from estimator.io.session import read_session
 from estimator.io.trajectories import import_trajectories, read_trajectory, read_tum, write_tum
+from tests.support.paths import REAL_DATA
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "ethz_handeye_2017"
-if not REAL.is_dir():  # CI lays shared/ beside the checkout
-    REAL = Path("/work/shared/data/real/ethz_handeye_2017")
+REAL = REAL_DATA / "ethz_handeye_2017"  # shared/data/real beside the checkout
 ARM = REAL / "robot_arm_real"
 ARM_MOUNT = ARM / "robot_arm_complete_bag_color_and_ir_base_link_sr300_hinge.csv"
 ARM_DEVICE = ARM / "robot_arm_complete_bag_color_and_ir_target_ir.csv"

@@ -1,4 +1,4 @@
-"""Fixtures of the reliability suite (issue 6); helpers live in ``rel_util``.
+"""Fixtures of the reliability suite (issue 6); helpers live in ``tests.support``.
 
 The simulated sessions come from the top-level ``simulated`` fixture
 (tests/conftest.py), shared with the rest of the test run.
@@ -18,7 +18,8 @@ from estimator.core.calibration import Calibration
 from estimator.io.calibfile import write_calibration
 from estimator.config import Config
 from estimator.core.kinematics import RobotModel
-from tests.reliability.rel_util import ROOT, Scene
+from tests.support.daemon import Scene
+from tests.support.paths import ROOT
 
 # The true mounting of the synthetic rover scenes: the shipped guess, a few degrees and 1-2 cm off.
 SCENE_X_T = np.array([0.10, 0.015, 0.115])

@@ -1,6 +1,6 @@
 """Issue 6, point 3: 10,000 random and mutated payloads on each input key; the daemon stays up and answers.
 
-Seeded mutations of valid CDR messages (``rel_util.mutate``: truncations, bit
+Seeded mutations of valid CDR messages (``tests.support.daemon.mutate``: truncations, bit
 flips, lengths set to edge values and huge sequence lengths, NaN / inf / huge
 float fields, inserted and deleted bytes, trailing garbage, another byte
 order, messages of another type, random bytes, empty and oversize payloads),
@@ -26,7 +26,7 @@ from estimator.wire.run import make_estimator
 from estimator.core import poses
 from estimator.wire import zenoh_io as zio
 from estimator.core.kinematics import RobotModel
-from tests.reliability.rel_util import Client, mutate, running_daemon, valid_payloads
+from tests.support.daemon import Client, mutate, running_daemon, valid_payloads
 
 PER_KEY = 10_000
 BURST = 500

@@ -33,7 +33,9 @@ from estimator.wire.run import make_estimator
 from estimator.io import messages as msgs
 from estimator.wire import zenoh_io as zio
 from estimator.wire import tools as zt
-from tests.reliability.rel_util import NO_SCOUTING, ROOT, Client, free_port, running_daemon, sim_config, subprocess_env
+from estimator.wire.zenoh_io import free_port
+from tests.support.daemon import NO_SCOUTING, Client, running_daemon, sim_config, subprocess_env
+from tests.support.paths import ROOT
 
 
 def _read(path: Path) -> dict[str, list[bytes]]:

@@ -37,7 +37,7 @@ from estimator.config import Config
 from estimator.solve.online import OnlineEstimator
 from estimator.io.session import read_session
 from estimator.sim.simulate import load_truth
-from tests.reliability.rel_util import Client, as_arrays, running_daemon, sim_config
+from tests.support.daemon import Client, as_arrays, running_daemon, sim_config
 
 T_JUMP_AFTER = 30.0  # s after the session start: the permanent jump (inside the pitch sweeps)
 SETTLE = 1.0  # s: "right again within a second"

@@ -12,7 +12,7 @@
   SIGKILL mid-run restarts from its state and answers right at once.
 
 The inputs are a synthetic standing rover whose head pans and tilts
-(``rel_util.Scene``), so every answer has a known true footprint; the daemon
+(``tests.support.daemon.Scene``), so every answer has a known true footprint; the daemon
 runs the online estimator with the true X as its calibration.
 """
 
@@ -40,11 +40,11 @@ from estimator.solve.passthrough import PassThroughEstimator
 from estimator.wire.run import make_estimator
 from estimator.wire import zenoh_io as zio
 from estimator.io.calibfile import read_calibration
-from tests.reliability.rel_util import (
+from estimator.wire.zenoh_io import free_port
+from tests.support.daemon import (
     Client,
     Scene,
     TcpProxy,
-    free_port,
     open_listener,
     running_daemon,
     subprocess_env,

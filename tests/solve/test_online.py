@@ -29,7 +29,7 @@ from estimator.config import Config
 from estimator.solve.online import OnlineEstimator, run_online
 from estimator.core.samples import Samples
 
-from tests.loaded import DRIFT_DURATION, Loaded, load  # noqa: E402 - shared with the other test module
+from tests.support.loaded import DRIFT_DURATION, Loaded, load  # noqa: E402 - shared with the other test module
 
 
 @pytest.fixture(scope="module")

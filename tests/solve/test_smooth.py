@@ -23,7 +23,7 @@ from estimator.solve.online import run_online
 from estimator.core.samples import Samples
 from estimator.sim.simulate import load_truth
 
-from tests.loaded import DRIFT_DURATION, Loaded, load  # noqa: E402 - shared with the other test module
+from tests.support.loaded import DRIFT_DURATION, Loaded, load  # noqa: E402 - shared with the other test module
 
 
 def uncorrected(s: Loaded, calibration: Calibration) -> np.ndarray:

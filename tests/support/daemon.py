@@ -1,7 +1,7 @@
-"""Helpers of the reliability suite: the daemon in-process on loopback, test peers, sessions, errors.
+"""The daemon in-process on loopback, test peers, sessions, errors (the daemon, acceptance and reliability tests).
 
-Imported by the suite's modules as ``tests.reliability.rel_util`` (the repo
-root is on pytest's python path).
+Imported as ``tests.support.daemon`` (the repo root is on pytest's python
+path). Free ports come from ``estimator.wire.zenoh_io.free_port``.
 """
 
 from __future__ import annotations
@@ -28,13 +28,12 @@ from estimator.solve import graph as g
 from estimator.io import messages as msgs
 from estimator.core import poses
 from estimator.wire import zenoh_io as zio
-from estimator.wire.zenoh_io import free_port
 from estimator.config import Config, ZenohConfig
 from estimator.io.calibfile import read_calibration
 from estimator.wire.run import make_estimator
 from estimator.sim.simulate import load_truth
+from tests.support.paths import ROOT
 
-ROOT = Path(__file__).resolve().parents[2]
 NO_SCOUTING = ZenohConfig(multicast_scouting=False)
 
 
@@ -180,6 +179,13 @@ class Client:
             zio.close_quietly(self.session)
 
 
+class RawClient(Client):
+    """A ``Client`` whose footprints are (arrival ``time.perf_counter()``, the PoseWithCovarianceStamped message)."""
+
+    def __init__(self, endpoint: str, keys: zio.Keys) -> None:
+        super().__init__(endpoint, keys, raw=True)
+
+
 @dataclass
 class DaemonRun:
     """A daemon running in a thread of the test process."""
@@ -190,6 +196,10 @@ class DaemonRun:
     stop: threading.Event
     box: dict = field(default_factory=dict)
 
+    def __iter__(self):
+        """``with running_daemon(...) as (endpoint, keys, box)``: where it listens, its keys, its result box."""
+        return iter((self.endpoint, self.keys, self.box))
+
     @property
     def report(self) -> dm.DaemonReport:
         return self.box["report"]
@@ -198,7 +208,7 @@ class DaemonRun:
 @contextmanager
 def running_daemon(config: Config, tmp_path: Path, *, listen: list[str] | None = None, **kwargs: Any):
     """``run_daemon`` in a thread; listens on a free port unless ``listen`` / ``connect`` say otherwise."""
-    endpoint = listen[0] if listen else f"tcp/127.0.0.1:{free_port()}"
+    endpoint = listen[0] if listen else f"tcp/127.0.0.1:{zio.free_port()}"
     if listen is None:
         listen = [] if kwargs.get("connect") else [endpoint]
     stop = threading.Event()

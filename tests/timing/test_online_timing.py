@@ -2,7 +2,7 @@
 
 Real parts: simulated sessions (the shipped Pepper URDF and the rover), read
 from their bag files, fed to the online estimator (real GTSAM, real
-Pinocchio) in arrival order (``tests.online_feed``), or replayed over real
+Pinocchio) in arrival order (``tests.support.online_feed``), or replayed over real
 Zenoh into the daemon. The simulator's clock: robot stamps = true time +
 clock_offset + clock_drift * (true time since the start); so the true
 ``time_offset`` (device minus robot) at device time t is
@@ -35,8 +35,9 @@ from estimator.core.kinematics import RobotModel
 from estimator.solve.online import OnlineEstimator
 from estimator.timing.online import STEP_RUN, Measurement, OnlineTiming
 from estimator.sim.simulate import load_truth
-from tests.online_feed import feed_session
-from tests.test_daemon import NO_SCOUTING, Client, running_daemon
+from tests.support.daemon import NO_SCOUTING, RawClient, running_daemon
+from tests.support.online_feed import feed_session
+from tests.support.paths import ROOT
 
 START = 100.0  # SimOptions.start: the first device stamp
 
@@ -127,7 +128,7 @@ def test_online_timing_can_be_turned_off(simulated) -> None:
 
 
 def _timing(offset_std: float | None = 0.001) -> OnlineTiming:
-    config = Config.from_yaml(Path(__file__).resolve().parents[1] / "config" / "robots" / "pepper.yaml")
+    config = Config.from_yaml(ROOT / "config" / "robots" / "pepper.yaml")
     return OnlineTiming(config.time, RobotModel(config.robot), 0.0, 0.0, offset_std, offset_std, "calibration")
 
 
@@ -205,7 +206,7 @@ def test_the_daemon_holds_poses_back_for_late_joints_and_publishes_its_timing(si
         config = dataclasses.replace(base, daemon=dataclasses.replace(base.daemon, hold_back=hold))
         estimator = make_estimator("online", config, cal)
         with running_daemon(config, tmp_path / f"h{hold}", estimator=estimator) as (endpoint, keys, _):
-            client = Client(endpoint, keys)
+            client = RawClient(endpoint, keys)
             attachments: queue.SimpleQueue = queue.SimpleQueue()
             sub = client.session.declare_subscriber(keys.calibration, lambda s: attachments.put(
                 None if s.attachment is None else json.loads(s.attachment.to_bytes())))

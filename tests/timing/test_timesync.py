@@ -39,10 +39,9 @@ from estimator.timing.timesync import (
     timing_from_calibration,
 )
 from estimator.io.trajectories import import_trajectories
+from tests.support.paths import REAL_DATA
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
-if not REAL.is_dir():
-    REAL = Path("/work/shared/data/real")
+REAL = REAL_DATA  # shared/data/real beside the checkout
 ETH = REAL / "ethz_handeye_2017"
 
 

@@ -10,7 +10,6 @@ import subprocess
 import sys
 import threading
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import gtsam
@@ -33,10 +32,10 @@ from estimator.config import Config
 from estimator.errors import ConfigError
 from estimator.core.kinematics import RobotModel
 from estimator.sim.simulate import load_truth
-from tests.reliability import rel_util as rel
-from tests.reliability.rel_util import NO_SCOUTING, free_port
+from estimator.wire.zenoh_io import free_port
+from tests.support.daemon import NO_SCOUTING, RawClient, running_daemon
+from tests.support.paths import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 GUESS_T = [0.09, 0.0, 0.10]
 GUESS_Q = [0.5, -0.5, -0.5, 0.5]
 CALIB_T = np.array([0.12, -0.01, 0.08])
@@ -93,24 +92,10 @@ def expected_footprint(config: Config, t: np.ndarray, q: np.ndarray, X: np.ndarr
     return poses.from_tq(t, q) @ poses.inverse(X) @ poses.inverse(robot.footprint_T_mount(dict(JOINTS)))
 
 
-class Client(rel.Client):
-    """The reliability suite's test peer, its footprints as (arrival perf_counter, PoseWithCovarianceStamped)."""
-
-    def __init__(self, endpoint: str, keys: zio.Keys) -> None:
-        super().__init__(endpoint, keys, raw=True)
-
-
-@contextmanager
-def running_daemon(config: Config, tmp_path: Path, **kwargs):
-    """``rel_util.running_daemon`` (run_daemon in a thread on a free port), yielding (endpoint, keys, box)."""
-    with rel.running_daemon(config, tmp_path, **kwargs) as run:
-        yield run.endpoint, run.keys, run.box
-
-
 def test_daemon_answers_every_device_pose_of_a_session(config, tmp_path, calib_file):
     items = write_session(tmp_path / "session", n=30)
     with running_daemon(config, tmp_path, calibration=calib_file) as (endpoint, keys, box):
-        client = Client(endpoint, keys)
+        client = RawClient(endpoint, keys)
         try:
             result = zt.replay(tmp_path / "session", keys, 4.0, client.session, wait_subscribers=5.0)
             assert result.matched and result.counts["device/pose"] == 30
@@ -159,7 +144,7 @@ def test_daemon_answers_a_simulated_session_close_to_the_truth(simulated, tmp_pa
     calibration = read_calibration(folder / "truth" / "extrinsic.yaml")
     estimator = make_estimator(kind, config, calibration)
     with running_daemon(config, tmp_path, estimator=estimator) as (endpoint, keys, _):
-        client = Client(endpoint, keys)
+        client = RawClient(endpoint, keys)
         try:
             result = zt.replay(folder / "session", keys, 5.0, client.session, wait_subscribers=5.0)
             answers = [client.footprint()[1] for _ in range(result.counts["device/pose"])]
@@ -181,7 +166,7 @@ def test_daemon_answers_a_simulated_session_close_to_the_truth(simulated, tmp_pa
 
 def test_loopback_latency_of_the_pose_path(config, tmp_path):
     with running_daemon(config, tmp_path) as (endpoint, keys, _):
-        client = Client(endpoint, keys)
+        client = RawClient(endpoint, keys)
         try:
             joints = msgs.encode_joint_state(9.0, list(JOINTS), np.array(list(JOINTS.values())))
             client.put(zio.JOINT_STATES, joints)
@@ -213,7 +198,7 @@ def _wrong_type_payload(kind: str) -> tuple[bytes, str]:
 
 def test_bad_payloads_are_counted_and_the_daemon_keeps_answering(config, tmp_path):
     with running_daemon(config, tmp_path) as (endpoint, keys, _):
-        client = Client(endpoint, keys)
+        client = RawClient(endpoint, keys)
         try:
             for kind in zio.INPUT_KEYS:
                 client.put(kind, b"\x00\x01\x00\x00\xff\xff\xff")  # truncated CDR
@@ -254,7 +239,7 @@ def test_bad_payloads_are_counted_and_the_daemon_keeps_answering(config, tmp_pat
 def test_a_restarted_clock_starts_a_fresh_stream(config, tmp_path):
     """Out of order by a little: dropped; far back (a session replayed again): answered."""
     with running_daemon(config, tmp_path, state_file="") as (endpoint, keys, _):
-        client = Client(endpoint, keys)
+        client = RawClient(endpoint, keys)
         try:
             answered = []
             for stamp in (100.0, 100.1, 100.05, 3.0, 3.1):
@@ -271,7 +256,7 @@ def test_a_restarted_clock_starts_a_fresh_stream(config, tmp_path):
 
 def test_joint_groups_sharing_a_stamp_are_not_duplicates(config, tmp_path):
     with running_daemon(config, tmp_path, state_file="") as (endpoint, keys, _):
-        client = Client(endpoint, keys)
+        client = RawClient(endpoint, keys)
         try:
             for names, values in ((["pan"], [0.3]), (["tilt"], [-0.2]), (["tilt"], [-0.2])):
                 client.put(zio.JOINT_STATES, msgs.encode_joint_state(5.0, names, np.array(values)))
@@ -305,7 +290,7 @@ class FlakyEstimator(PassThroughEstimator):
 def test_estimator_exceptions_are_counted_not_fatal(config, tmp_path):
     estimator = FlakyEstimator(config)
     with running_daemon(config, tmp_path, estimator=estimator, state_file="") as (endpoint, keys, box):
-        client = Client(endpoint, keys)
+        client = RawClient(endpoint, keys)
         try:
             for i in range(10):
                 client.put(zio.DEVICE_POSE, msgs.encode_pose_stamped(1.0 + 0.1 * i, "map", np.array([0.01 * i, 0, 1]),
@@ -324,7 +309,7 @@ def test_estimator_exceptions_are_counted_not_fatal(config, tmp_path):
 def test_state_is_saved_on_stop_and_restored_on_start(config, tmp_path, calib_file):
     state_file = tmp_path / "robot.state.yaml"
     with running_daemon(config, tmp_path, calibration=calib_file, state_file=state_file) as (endpoint, keys, _):
-        client = Client(endpoint, keys)
+        client = RawClient(endpoint, keys)
         try:
             for stamp, t, q in device_poses(5, t0=1.0):
                 client.put(zio.DEVICE_POSE, msgs.encode_pose_stamped(stamp, "map", t, q))
@@ -340,7 +325,7 @@ def test_state_is_saved_on_stop_and_restored_on_start(config, tmp_path, calib_fi
 
     # Restart without --calibration: the saved X wins over the config's extrinsic_guess.
     with running_daemon(config, tmp_path, state_file=state_file) as (endpoint, keys, _):
-        client = Client(endpoint, keys)
+        client = RawClient(endpoint, keys)
         try:
             stamp, t, q = device_poses(1, t0=2.0)[0]
             client.put(zio.DEVICE_POSE, msgs.encode_pose_stamped(stamp, "map", t, q))
@@ -360,7 +345,7 @@ def test_an_unreadable_state_file_is_moved_aside(config, tmp_path):
     state_file = tmp_path / "robot.state.yaml"
     state_file.write_text("slamcal_daemon_state: [unterminated")
     with running_daemon(config, tmp_path, state_file=state_file) as (endpoint, keys, _):
-        client = Client(endpoint, keys)
+        client = RawClient(endpoint, keys)
         try:
             status = client.status_where(lambda s: True)
         finally:
@@ -421,7 +406,7 @@ def test_the_run_command_stops_cleanly_on_sigterm(config, tmp_path):
             with socket.socket() as s:
                 up = s.connect_ex(("127.0.0.1", port)) == 0
             if up:
-                client = Client(f"tcp/127.0.0.1:{port}", zio.Keys("cli/test"))
+                client = RawClient(f"tcp/127.0.0.1:{port}", zio.Keys("cli/test"))
             else:
                 time.sleep(0.05)
         try:

@@ -24,8 +24,8 @@ from estimator.wire import tools as zt
 from estimator.io.bags import SessionWriter
 from estimator.config import TopicsConfig, ZenohConfig
 from estimator.errors import ConfigError, SessionError
+from tests.support.paths import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 NO_SCOUTING = ZenohConfig(multicast_scouting=False)
 
 
