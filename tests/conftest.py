@@ -19,8 +19,8 @@ import pytest
 from rosbags.highlevel import AnyReader
 
 from estimator.sim.simulate import SimOptions, simulate
+from tests.support.paths import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 ROBOTS_DIR = ROOT / "config" / "robots"
 
 # A two-joint robot with its own frame names and a tilted nod axis: the general case.

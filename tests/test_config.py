@@ -10,8 +10,8 @@ import yaml
 from estimator.cli import main as cli_main
 from estimator.config import Config
 from estimator.errors import ConfigError
+from tests.support.paths import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_default_yaml_documents_every_key_with_its_default() -> None:

@@ -7,14 +7,9 @@ on a free loopback port; the sessions are replayed faster than real time by
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import os
 import signal
-import socket
 import subprocess
-import sys
-import time
 from pathlib import Path
 
 import gtsam
@@ -23,7 +18,6 @@ import pytest
 import yaml
 
 from estimator.wire.run import make_estimator
-from estimator.solve import graph as g
 from estimator.io import messages as msgs
 from estimator.core import poses
 from estimator.wire import zenoh_io as zio
@@ -34,8 +28,9 @@ from estimator.core.kinematics import RobotModel
 from estimator.io.session import read_session
 from estimator.sim.simulate import load_truth
 from estimator.wire.zenoh_io import free_port
-from tests.support.daemon import NO_SCOUTING, RawClient, running_daemon
-from tests.support.paths import ROOT
+from tests.support.daemon import RawClient, running_daemon, sim_config, write_config
+from tests.support.loaded import truth_errors
+from tests.support.processes import start_run, wait_listening
 
 
 def _replay_into_daemon(folder: Path, config: Config, calibration_path: Path, tmp_path: Path, rate: float):
@@ -56,28 +51,16 @@ def _replay_into_daemon(folder: Path, config: Config, calibration_path: Path, tm
     return stamps, T, status
 
 
-def _horizontal(folder: Path, stamps: np.ndarray, T: np.ndarray) -> np.ndarray:
-    truth = load_truth(folder)
-    idx = np.searchsorted(truth.stamps, stamps)
-    assert np.allclose(truth.stamps[idx], stamps, atol=1e-6)
-    return g.horizontal_errors(T, truth.map_T_footprint[idx], np.asarray(truth.scenario["floor_coef"]))
-
-
-def _config(folder: Path) -> Config:
-    config = Config.from_yaml(folder / "config.yaml")
-    return dataclasses.replace(config, zenoh=NO_SCOUTING)
-
-
 def test_swing_through_the_daemon_with_a_wrong_calibration(simulated, tmp_path: Path) -> None:
     folder = simulated("pepper", "swing", 0)
-    config = _config(folder)
+    config = sim_config(folder)
     stamps, T, status = _replay_into_daemon(folder, config, folder / "calibration_supplied.yaml", tmp_path, rate=4.0)
-    error = _horizontal(folder, stamps, T)
+    error = truth_errors(folder, stamps, T)
     # The uncorrected footprint on the same session, from the same wrong calibration.
     samples = read_session(folder / "session", config, RobotModel(config.robot))
     X = read_calibration(folder / "calibration_supplied.yaml").mount_T_device.matrix()
     uncorrected = samples.map_T_device @ poses.inverse(X)[None] @ poses.inverse(samples.footprint_T_mount)
-    raw = _horizontal(folder, samples.stamps, uncorrected)
+    raw = truth_errors(folder, samples.stamps, uncorrected)
     assert len(stamps) == len(load_truth(folder).stamps)
     assert raw.max() > 0.30, raw.max()
     assert error.max() < 0.10, error.max()
@@ -93,9 +76,9 @@ def test_swing_through_the_daemon_with_a_wrong_calibration(simulated, tmp_path: 
 @pytest.mark.slow
 def test_drift_through_the_daemon_tracks_the_strap(simulated, tmp_path: Path) -> None:
     folder = simulated("pepper", "drift", 0)  # ten minutes
-    config = _config(folder)
+    config = sim_config(folder)
     stamps, T, status = _replay_into_daemon(folder, config, folder / "truth" / "extrinsic.yaml", tmp_path, rate=10.0)
-    error = _horizontal(folder, stamps, T)
+    error = truth_errors(folder, stamps, T)
     assert math.sqrt(np.mean(error**2)) < 0.02
     # The published calibration at the end against the true, drifted X.
     truth = load_truth(folder)
@@ -109,23 +92,9 @@ def test_drift_through_the_daemon_tracks_the_strap(simulated, tmp_path: Path) ->
     assert angle < math.radians(0.3), math.degrees(angle)
 
 
-def _start_run(config_path: Path, calibration: Path, port: int, state_file: Path, cwd: Path) -> subprocess.Popen:
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.Popen(
-        [sys.executable, "-m", "estimator.cli", "run", "--config", str(config_path), "--calibration", str(calibration),
-         "--listen", f"tcp/127.0.0.1:{port}", "--state-file", str(state_file)],
-        cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
 def _connect(proc: subprocess.Popen, port: int, keys: zio.Keys) -> RawClient:
-    deadline = time.monotonic() + 30
-    while True:
-        assert proc.poll() is None, proc.communicate()
-        assert time.monotonic() < deadline, "the daemon never came up"
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return RawClient(f"tcp/127.0.0.1:{port}", keys)
-        time.sleep(0.05)
+    wait_listening(proc, port, timeout=30.0)
+    return RawClient(f"tcp/127.0.0.1:{port}", keys)
 
 
 def _split_session(folder: Path, t_split: float, out: Path) -> tuple[Path, Path]:
@@ -144,12 +113,8 @@ def _split_session(folder: Path, t_split: float, out: Path) -> tuple[Path, Path]
 
 def test_sigterm_and_restart_resume_as_accurate(simulated, tmp_path: Path) -> None:
     folder = simulated("pepper", "drift", 1, duration=120.0)
-    config = _config(folder)
-    config_path = tmp_path / "config.yaml"
-    data = yaml.safe_load((folder / "config.yaml").read_text())
-    data["robot"]["urdf"] = str(folder / "robot.urdf")
-    data["zenoh"] = {"multicast_scouting": False}
-    config_path.write_text(yaml.safe_dump(data))
+    config = sim_config(folder)
+    config_path = write_config(tmp_path / "config.yaml", folder)
     truth = load_truth(folder)
     first, second = _split_session(folder, float(truth.stamps[0] + 60.0), tmp_path)
     state_file = tmp_path / "state.yaml"
@@ -157,7 +122,7 @@ def test_sigterm_and_restart_resume_as_accurate(simulated, tmp_path: Path) -> No
     errors = []
     for part in (first, second):
         port = free_port()
-        proc = _start_run(config_path, folder / "truth" / "extrinsic.yaml", port, state_file, tmp_path)
+        proc = start_run(config_path, folder / "truth" / "extrinsic.yaml", port, state_file, tmp_path)
         try:
             client = _connect(proc, port, keys)
             try:
@@ -175,7 +140,7 @@ def test_sigterm_and_restart_resume_as_accurate(simulated, tmp_path: Path) -> No
         stamps = np.array([msgs.seconds_of(a.header.stamp) for a in answers])
         values = [msgs.pose_from_msg(a) for a in answers]
         T = poses.from_tq(np.array([v.translation for v in values]), np.array([v.quat_xyzw for v in values]))
-        errors.append(_horizontal(folder, stamps, T))
+        errors.append(truth_errors(folder, stamps, T))
     assert yaml.safe_load(state_file.read_text())["state"]
     # The first 10 s after the restart are as accurate as the last 10 s before the kill
     # (both well inside the drift session's 2 cm; "as accurate": within 1.5x or 5 mm).
@@ -190,11 +155,11 @@ def test_the_daemon_puts_robot_stamps_on_the_device_clock(simulated, tmp_path: P
     from estimator.io.calibfile import write_calibration
 
     folder = simulated("rover", "rover", 4, clock_offset=-35.0)
-    config = _config(folder)
+    config = sim_config(folder)
     result = calibrate_session(folder / "session", config, RobotModel(config.robot))
     assert result.calibration.extra["time_offset"] == pytest.approx(35.0, abs=2e-3)
     calib = write_calibration(result.calibration, tmp_path / "calib.yaml")
     stamps, T, status = _replay_into_daemon(folder, config, calib, tmp_path, rate=10.0)
     assert status["health"]["time_offset_s"] == pytest.approx(35.0, abs=2e-3)
-    error = _horizontal(folder, stamps, T)
+    error = truth_errors(folder, stamps, T)
     assert np.median(error) < 0.01, np.median(error)

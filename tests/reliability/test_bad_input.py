@@ -38,7 +38,8 @@ from estimator.io.calibfile import read_calibration, write_calibration
 from estimator.config import Config
 from estimator.io.session import read_session
 from estimator.sim.simulate import load_truth
-from tests.support.daemon import Client, as_arrays, running_daemon, sim_config, truth_errors
+from tests.support.daemon import Client, as_arrays, running_daemon, sim_config
+from tests.support.loaded import truth_errors
 
 RATIO = 1.5
 FAULT_REASONS = {  # scenario fault kind -> (reason offline, reason in the daemon, where the daemon counts it)

@@ -1,6 +1,6 @@
 """Issue 6, point 3: 10,000 random and mutated payloads on each input key; the daemon stays up and answers.
 
-Seeded mutations of valid CDR messages (``tests.support.daemon.mutate``: truncations, bit
+Seeded mutations of valid CDR messages (``tests.support.fuzz.mutate``: truncations, bit
 flips, lengths set to edge values and huge sequence lengths, NaN / inf / huge
 float fields, inserted and deleted bytes, trailing garbage, another byte
 order, messages of another type, random bytes, empty and oversize payloads),
@@ -26,7 +26,8 @@ from estimator.wire.run import make_estimator
 from estimator.core import poses
 from estimator.wire import zenoh_io as zio
 from estimator.core.kinematics import RobotModel
-from tests.support.daemon import Client, mutate, running_daemon, valid_payloads
+from tests.support.daemon import Client, running_daemon
+from tests.support.fuzz import mutate, valid_payloads
 
 PER_KEY = 10_000
 BURST = 500

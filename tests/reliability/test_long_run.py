@@ -26,11 +26,12 @@ from __future__ import annotations
 import importlib.util
 import re
 import sys
-from pathlib import Path
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "long_run.py"
+from tests.support.paths import ROOT
+
+SCRIPT = ROOT / "scripts" / "long_run.py"
 CPU_RATIO_BOUND = 8.0  # slowest update / median, solver CPU time (measured 2.0-5.2x, see above)
 
 

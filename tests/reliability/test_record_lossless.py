@@ -34,7 +34,8 @@ from estimator.io import messages as msgs
 from estimator.wire import zenoh_io as zio
 from estimator.wire import tools as zt
 from estimator.wire.zenoh_io import free_port
-from tests.support.daemon import NO_SCOUTING, Client, running_daemon, sim_config, subprocess_env
+from tests.support.daemon import NO_SCOUTING, Client, running_daemon, sim_config
+from tests.support.processes import subprocess_env
 from tests.support.paths import ROOT
 
 

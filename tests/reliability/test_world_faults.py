@@ -23,7 +23,6 @@ import os
 import queue
 import random
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -41,14 +40,9 @@ from estimator.wire.run import make_estimator
 from estimator.wire import zenoh_io as zio
 from estimator.io.calibfile import read_calibration
 from estimator.wire.zenoh_io import free_port
-from tests.support.daemon import (
-    Client,
-    Scene,
-    TcpProxy,
-    open_listener,
-    running_daemon,
-    subprocess_env,
-)
+from tests.support.daemon import Client, Scene, running_daemon
+from tests.support.processes import start_run, subprocess_env, wait_listening
+from tests.support.proxy import TcpProxy, open_listener
 
 RATE = 30.0  # Hz, device poses (and joint states at the same stamps)
 TOL = 0.005  # m: the footprint of a clean, consistent stream with the true X
@@ -293,22 +287,9 @@ def test_the_state_file_survives_sigkill_during_saves(rover_config, scene, scene
     assert not list(tmp_path.glob(f".{state_file.name}.*"))
 
 
-def _start_run(config_path: Path, calibration: Path, port: int, state_file: Path, cwd: Path) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "estimator.cli", "run", "--config", str(config_path), "--calibration", str(calibration),
-         "--listen", f"tcp/127.0.0.1:{port}", "--state-file", str(state_file)],
-        cwd=cwd, env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
 def _connect(proc: subprocess.Popen, port: int, keys: zio.Keys) -> Client:
-    deadline = time.monotonic() + 30
-    while True:
-        assert proc.poll() is None, proc.communicate()
-        assert time.monotonic() < deadline, "the daemon never came up"
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return Client(f"tcp/127.0.0.1:{port}", keys, wait_match=15.0)
-        time.sleep(0.05)
+    wait_listening(proc, port, timeout=30.0)
+    return Client(f"tcp/127.0.0.1:{port}", keys, wait_match=15.0)
 
 
 def test_slamcal_run_killed_with_sigkill_restarts_from_its_state(rover_config, scene, scene_calibration, tmp_path):
@@ -319,7 +300,7 @@ def test_slamcal_run_killed_with_sigkill_restarts_from_its_state(rover_config, s
     saves = []
     for round_ in range(3):
         port = free_port()
-        proc = _start_run(rover_config.source, scene_calibration, port, state_file, tmp_path)
+        proc = start_run(rover_config.source, scene_calibration, port, state_file, tmp_path)
         try:
             client = _connect(proc, port, keys)
             try:

@@ -1,7 +1,10 @@
-"""The daemon in-process on loopback, test peers, sessions, errors (the daemon, acceptance and reliability tests).
+"""The daemon in a thread of the test process, on loopback; test peers that feed it and collect its answers.
 
-Imported as ``tests.support.daemon`` (the repo root is on pytest's python
-path). Free ports come from ``estimator.wire.zenoh_io.free_port``.
+Also ``Scene``: consistent synthetic streams (a standing rover, its head
+panning and tilting) whose every answer has a known footprint. Used by the
+daemon's, the acceptance and the reliability tests. Free ports
+come from ``estimator.wire.zenoh_io.free_port``; ``slamcal`` in a child
+process from ``tests.support.processes``.
 """
 
 from __future__ import annotations
@@ -10,7 +13,6 @@ import dataclasses
 import json
 import os
 import queue
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -24,15 +26,12 @@ import yaml
 import zenoh
 
 from estimator.wire import daemon as dm
-from estimator.solve import graph as g
 from estimator.io import messages as msgs
 from estimator.core import poses
 from estimator.wire import zenoh_io as zio
 from estimator.config import Config, ZenohConfig
 from estimator.io.calibfile import read_calibration
 from estimator.wire.run import make_estimator
-from estimator.sim.simulate import load_truth
-from tests.support.paths import ROOT
 
 NO_SCOUTING = ZenohConfig(multicast_scouting=False)
 
@@ -55,10 +54,6 @@ def write_config(path: Path, folder: Path, **daemon: Any) -> Path:
         data.setdefault("daemon", {}).update(daemon)
     path.write_text(yaml.safe_dump(data))
     return path
-
-
-def subprocess_env() -> dict[str, str]:
-    return dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
 
 
 @dataclass
@@ -245,14 +240,6 @@ def running_daemon(config: Config, tmp_path: Path, *, listen: list[str] | None =
         raise box["error"]
 
 
-def truth_errors(folder: Path, stamps: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """Horizontal footprint errors [m] against DIR/truth at the given device stamps."""
-    truth = load_truth(folder)
-    idx = np.clip(np.searchsorted(truth.stamps, stamps), 0, len(truth.stamps) - 1)
-    assert np.allclose(truth.stamps[idx], stamps, atol=1e-6), "answers at stamps the truth does not have"
-    return g.horizontal_errors(T, truth.map_T_footprint[idx], np.asarray(truth.scenario["floor_coef"]))
-
-
 def as_arrays(footprints: list[Footprint]) -> tuple[np.ndarray, np.ndarray]:
     """(stamps (N,), map_T_footprint (N, 4, 4)) of answers, in arrival order."""
     if not footprints:
@@ -268,191 +255,6 @@ def rss_mb(pid: int | None = None) -> float:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024.0
     raise RuntimeError("no VmRSS in " + path)
-
-
-# --------------------------------------------------------------------------- fuzzing
-
-
-def valid_payloads(kind: str, rng: np.random.Generator, joints: list[str], n: int = 8) -> list[bytes]:
-    """A few valid CDR messages of the key's type (the seeds the mutations start from)."""
-    out = []
-    for i in range(n):
-        stamp = float(rng.uniform(0, 2e5))
-        t = rng.normal(size=3)
-        q = rng.normal(size=4)
-        q /= np.linalg.norm(q)
-        frame = "map" * int(rng.integers(0, 4))
-        if kind == zio.DEVICE_POSE:
-            out.append(msgs.encode_pose_stamped(stamp, frame, t, q))
-        elif kind == zio.JOINT_STATES:
-            names = list(rng.choice(joints, size=int(rng.integers(1, len(joints) + 1)), replace=False))
-            out.append(msgs.encode_joint_state(stamp, names, rng.normal(size=len(names))))
-        elif kind == zio.ODOM:
-            out.append(msgs.encode_odometry(stamp, frame, "base_footprint", t, q))
-        else:
-            n_ = rng.normal(size=3)
-            out.append(msgs.encode_plane(np.r_[n_ / np.linalg.norm(n_), rng.normal()]))
-    return out
-
-
-_SPECIAL_U32 = (0, 1, 2, 3, 4, 7, 8, 0x7F, 0xFF, 0xFFFF, 0x7FFFFFFF, 0x80000000, 0xFFFFFFFF, 0xFFFFFFFE)
-_SPECIAL_F64 = (np.nan, np.inf, -np.inf, 1e308, -1e308, 5e-324, -0.0, 1e20, 1e9)
-
-
-def mutate(seed: bytes, rng: np.random.Generator, others: list[bytes]) -> tuple[str, bytes]:
-    """One damaged payload from a valid one: (mutation name, bytes).
-
-    Truncations, bit flips, random bytes overwritten, 32-bit words (sequence
-    and string lengths, stamps) set to edge values (huge lengths), 64-bit
-    words set to NaN / inf / huge, bytes inserted or deleted, garbage after a
-    valid message, a CDR header with the other byte order, a message of another
-    type, pure random bytes, nothing at all.
-    """
-    b = bytearray(seed)
-    kind = int(rng.integers(0, 12))
-    if kind == 0:
-        return "truncate", bytes(b[: int(rng.integers(0, len(b)))])
-    if kind == 1:
-        for _ in range(int(rng.integers(1, 9))):
-            i = int(rng.integers(0, len(b)))
-            b[i] ^= 1 << int(rng.integers(0, 8))
-        return "bit_flip", bytes(b)
-    if kind == 2:
-        i = int(rng.integers(0, len(b)))
-        k = int(rng.integers(1, 17))
-        b[i:i + k] = rng.integers(0, 256, size=len(b[i:i + k]), dtype=np.uint8).tobytes()
-        return "random_bytes", bytes(b)
-    if kind == 3:  # a length (or any aligned 32-bit word) set to an edge value
-        words = max(1, (len(b) - 4) // 4)
-        i = 4 + 4 * int(rng.integers(0, words))
-        value = int(rng.choice(_SPECIAL_U32)) if rng.random() < 0.7 else int(rng.integers(0, 2**32))
-        b[i:i + 4] = value.to_bytes(4, "little")
-        return "length", bytes(b[: max(len(b), i + 4)])
-    if kind == 4:  # an aligned 64-bit field set to NaN, inf, huge, denormal
-        words = max(1, (len(b) - 4) // 8)
-        for _ in range(int(rng.integers(1, 4))):
-            i = 4 + 8 * int(rng.integers(0, words))
-            b[i:i + 8] = np.float64(rng.choice(_SPECIAL_F64)).tobytes()
-        return "float", bytes(b)
-    if kind == 5:
-        i = int(rng.integers(0, len(b) + 1))
-        return "insert", bytes(b[:i] + rng.integers(0, 256, size=int(rng.integers(1, 9)), dtype=np.uint8).tobytes() + b[i:])
-    if kind == 6:
-        i = int(rng.integers(0, len(b)))
-        return "delete", bytes(b[:i] + b[i + int(rng.integers(1, 9)):])
-    if kind == 7:
-        return "trailing", bytes(b) + rng.integers(0, 256, size=int(rng.integers(1, 64)), dtype=np.uint8).tobytes()
-    if kind == 8:
-        b[1] = int(rng.choice([0x00, 0x02, 0x03, 0xFF]))  # byte order / representation id
-        return "header", bytes(b)
-    if kind == 9:
-        return "other_type", others[int(rng.integers(0, len(others)))]
-    if kind == 10:
-        if rng.random() < 0.05:
-            return "empty", b""
-        return "random", rng.integers(0, 256, size=int(rng.integers(1, 300)), dtype=np.uint8).tobytes()
-    # a huge sequence length in the first length-looking word after the header
-    i = 4 + 4 * int(rng.integers(0, max(1, min(8, (len(b) - 4) // 4))))
-    b[i:i + 4] = (0xFFFFFFFF - int(rng.integers(0, 16))).to_bytes(4, "little")
-    return "huge_length", bytes(b)
-
-
-# --------------------------------------------------------------------------- a link that can be cut
-
-
-class TcpProxy:
-    """A loopback TCP forwarder to ``target_port``; ``cut()`` resets every link through it at once.
-
-    Put it between two Zenoh peers (one connects to ``endpoint``, the other
-    listens on the target) to cut their link without closing either session;
-    the connecting peer then reconnects through the proxy by itself.
-    """
-
-    def __init__(self, target_port: int) -> None:
-        self.target_port = target_port
-        self._server = socket.create_server(("127.0.0.1", 0))
-        self.port = self._server.getsockname()[1]
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        self._lock = threading.Lock()
-        self._socks: list[socket.socket] = []
-        self._closed = False
-        self.accepted = 0
-        self.refusing = threading.Event()
-        threading.Thread(target=self._accept, daemon=True, name="test-proxy").start()
-
-    def _accept(self) -> None:
-        while True:
-            try:
-                conn, _ = self._server.accept()
-            except OSError:
-                return
-            if self.refusing.is_set():
-                _reset(conn)
-                continue
-            try:
-                up = socket.create_connection(("127.0.0.1", self.target_port), timeout=2.0)
-            except OSError:
-                _reset(conn)
-                continue
-            with self._lock:
-                if self._closed:
-                    _reset(conn)
-                    _reset(up)
-                    return
-                self._socks += [conn, up]
-                self.accepted += 1
-            for a, b in ((conn, up), (up, conn)):
-                threading.Thread(target=_pump, args=(a, b), daemon=True, name="test-proxy-pump").start()
-
-    def cut(self) -> None:
-        """Reset every open link (RST: both ends see the connection die)."""
-        with self._lock:
-            socks, self._socks = self._socks, []
-        for s in socks:
-            _reset(s)
-
-    def close(self) -> None:
-        with self._lock:
-            self._closed = True
-        try:
-            self._server.close()
-        except OSError:
-            pass
-        self.cut()
-
-
-def _reset(s: socket.socket) -> None:
-    try:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, b"\x01\x00\x00\x00\x00\x00\x00\x00")
-    except OSError:
-        pass
-    try:
-        s.close()
-    except OSError:
-        pass
-
-
-def _pump(src: socket.socket, dst: socket.socket) -> None:
-    try:
-        while True:
-            data = src.recv(65536)
-            if not data:
-                break
-            dst.sendall(data)
-    except OSError:
-        pass
-    for s in (src, dst):
-        try:
-            s.shutdown(socket.SHUT_RDWR)
-        except OSError:
-            pass
-
-
-def open_listener(endpoint: str, gossip: bool = False) -> zenoh.Session:
-    """A Zenoh peer listening on ``endpoint``, no scouting, gossip off (the proxy stays the only path)."""
-    conf = zio.zenoh_config(NO_SCOUTING, listen=[endpoint])
-    conf.insert_json5("scouting/gossip/enabled", json.dumps(gossip))
-    return zenoh.open(conf)
 
 
 # --------------------------------------------------------------------------- consistent synthetic streams (rover)

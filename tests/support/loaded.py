@@ -1,4 +1,4 @@
-"""Simulated sessions read back with their truth at the sample stamps (test_online, test_smooth)."""
+"""Simulated sessions read back with their truth at the sample stamps; errors against that truth."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import numpy as np
 
 from estimator.config import Config
 from estimator.core.samples import Samples
+from estimator.solve import graph as g
 from estimator.io.session import read_session
 from estimator.sim.simulate import load_truth
 
@@ -35,3 +36,11 @@ def load(folder: Path) -> Loaded:
     assert np.allclose(truth.stamps[idx], samples.stamps, atol=1e-6)
     floor = np.asarray(truth.scenario["floor_coef"], dtype=float)
     return Loaded(folder, config, samples, truth.map_T_footprint[idx], truth.mount_T_device[idx], floor)
+
+
+def truth_errors(folder: Path, stamps: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Horizontal footprint errors [m] against DIR/truth at the given device stamps."""
+    truth = load_truth(folder)
+    idx = np.clip(np.searchsorted(truth.stamps, stamps), 0, len(truth.stamps) - 1)
+    assert np.allclose(truth.stamps[idx], stamps, atol=1e-6), "answers at stamps the truth does not have"
+    return g.horizontal_errors(T, truth.map_T_footprint[idx], np.asarray(truth.scenario["floor_coef"]))

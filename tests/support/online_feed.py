@@ -13,14 +13,13 @@ from pathlib import Path
 import numpy as np
 from rosbags.highlevel import AnyReader
 
-from estimator.solve import graph as g
 from estimator.io import messages as msgs
 from estimator.core.calibration import Calibration
 from estimator.config import Config
 from estimator.core.interface import DevicePose, FloorSample, JointSample, OdomSample
 from estimator.core.poses import matrix_from_tq
 from estimator.solve.online import OnlineEstimator
-from estimator.sim.simulate import load_truth
+from tests.support.loaded import truth_errors
 
 
 @dataclass
@@ -32,11 +31,7 @@ class Fed:
     trace: list[tuple[float, float, float, float, float]] = field(default_factory=list)
 
     def horizontal_errors(self, folder: Path) -> np.ndarray:
-        truth = load_truth(folder)
-        idx = np.searchsorted(truth.stamps, self.stamps)
-        assert np.allclose(truth.stamps[idx], self.stamps, atol=1e-6)
-        return g.horizontal_errors(self.map_T_footprint, truth.map_T_footprint[idx],
-                                   np.asarray(truth.scenario["floor_coef"]))
+        return truth_errors(folder, self.stamps, self.map_T_footprint)
 
 
 def feed_session(folder: Path, config: Config, calibration: Calibration | None,

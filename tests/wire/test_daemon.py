@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import os
 import signal
 import socket
 import subprocess
@@ -35,6 +34,7 @@ from estimator.sim.simulate import load_truth
 from estimator.wire.zenoh_io import free_port
 from tests.support.daemon import NO_SCOUTING, RawClient, running_daemon
 from tests.support.paths import ROOT
+from tests.support.processes import subprocess_env
 
 GUESS_T = [0.09, 0.0, 0.10]
 GUESS_Q = [0.5, -0.5, -0.5, 0.5]
@@ -392,11 +392,10 @@ def test_bad_prefix_and_mismatched_calibration_are_config_errors(config, tmp_pat
 def test_the_run_command_stops_cleanly_on_sigterm(config, tmp_path):
     port = free_port()
     state_file = tmp_path / "cli.state.yaml"
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     proc = subprocess.Popen(
         [sys.executable, "-m", "estimator.cli", "run", "--config", str(config.source),
          "--listen", f"tcp/127.0.0.1:{port}", "--state-file", str(state_file), "--prefix", "cli/test"],
-        cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        cwd=tmp_path, env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         client = None
         deadline = time.monotonic() + 20

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -22,11 +20,12 @@ from estimator.io import messages as msgs
 from estimator.wire import zenoh_io as zio
 from estimator.wire import tools as zt
 from estimator.io.bags import SessionWriter
-from estimator.config import TopicsConfig, ZenohConfig
+from estimator.config import TopicsConfig
 from estimator.errors import ConfigError, SessionError
+from tests.support.daemon import NO_SCOUTING
 from tests.support.paths import ROOT
+from tests.support.processes import subprocess_env, wait_listening
 
-NO_SCOUTING = ZenohConfig(multicast_scouting=False)
 
 
 @pytest.fixture
@@ -275,20 +274,8 @@ def test_record_stores_json_status_and_odd_payloads(tmp_path, peers):
 
 def _slamcal(*argv: str) -> subprocess.Popen:
     """``slamcal ARGV`` in a child process (so that it can be signalled or killed)."""
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.Popen([sys.executable, "-m", "estimator.cli", *argv], cwd=ROOT, env=env,
+    return subprocess.Popen([sys.executable, "-m", "estimator.cli", *argv], cwd=ROOT, env=subprocess_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def _wait_listening(port: int, proc: subprocess.Popen, timeout: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        assert proc.poll() is None, proc.communicate()
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise AssertionError("the child never listened")
 
 
 @pytest.mark.parametrize("how", ["SIGTERM", "SIGKILL"])
@@ -298,7 +285,7 @@ def test_record_process_survives_termination(tmp_path, how):
     proc = _slamcal("record", "--out", str(out), "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast",
                     "--split", "0.2")
     try:
-        _wait_listening(port, proc)
+        wait_listening(proc, port, timeout=20.0)
         session = write_session(tmp_path / "in", n=40, dt=0.02)
         zs = zio.open_session(NO_SCOUTING, connect=[f"tcp/127.0.0.1:{port}"])
         try:
