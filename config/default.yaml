@@ -1,6 +1,7 @@
 # slamcal config: every key with its default. Paths are relative to this file.
-# Sections robot, extrinsic_guess, floor and topics are CONTRACT.md's; the rest
-# are slamcal's own. A key not listed here is an error (exit status 2).
+# Sections robot, extrinsic_guess, floor and topics describe the robot and the
+# session; the rest tune slamcal. docs/interface.md ("Config") explains each.
+# A key not listed here is an error (exit status 2).
 
 robot:
   urdf: null                   # the robot's URDF; null: two plain trajectories (/mount/pose), calibrate only
@@ -50,7 +51,7 @@ validation:                    # checks at the input boundary (sessions and Zeno
   jump_speed: 3.0              # m/s: faster device motion is a SLAM relocalization jump
   jump_angular_speed: 10.0     # rad/s: likewise for rotation
 
-time:                          # clock offset and joint-state latency (estimator/timing/timesync.py)
+time:                          # clock offset and joint-state latency (estimator/timing/)
   estimate: true               # calibrate searches both (written to calib.yaml); false: the two values below as given
   offset: 0.0                  # s, device clock minus robot clock (a robot stamp u is device time u + offset);
                                #   used until calibrated, and kept when the motion cannot tell

@@ -1,7 +1,7 @@
 """One exception base for slamcal, a subclass per kind of failure.
 
-The CLI maps these to exit statuses (CONTRACT.md): 2 bad usage or bad input,
-3 a calibration that finished with undetermined parameters.
+The CLI maps these to exit statuses (docs/interface.md, "Exit statuses"): 2 bad
+usage or bad input, 3 a calibration that finished with undetermined parameters.
 """
 
 

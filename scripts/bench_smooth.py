@@ -19,6 +19,12 @@ footprint errors against the truth say what each buys. X's prior is the true
 X at the start (``truth/extrinsic.yaml``, std 1 cm / 10 mrad): the drift is
 the smoother's to find.
 
+Goal: smoothing faster than 100x real time. Smoothing is what a user re-runs
+on a recording after every new calibration; at 100x an hour of session takes
+under 36 s and a working day of recordings (8 h) under 5 minutes, so it can be
+re-run at will rather than scheduled. The ratio to Eq. 5 alone says what the
+graph over the whole session costs beyond the per-frame closed form.
+
 Usage: python scripts/bench_smooth.py [--duration 3600] [--seed 0] [--repeat 3] [--out DIR]
 """
 
@@ -42,7 +48,7 @@ from estimator.core.kinematics import RobotModel
 from estimator.io.session import read_session
 from estimator.sim.simulate import SimOptions, load_truth, simulate
 
-GOAL = 100.0  # x real time (issue 5)
+GOAL = 100.0  # x real time: an hour of session smoothed in under 36 s (see the docstring)
 
 
 def _best(fn, repeat: int) -> tuple[float, object]:

@@ -1,4 +1,4 @@
-"""Long run of the daemon (issue 6, point 5): memory and per-keyframe update times over an hour of input.
+"""Long run of the daemon: memory and per-keyframe update times over an hour of input.
 
 A simulated Pepper session (``drift``: head sweeps, base turns and drives,
 the strap slipping; device poses at 30 Hz, joint states at 100 Hz, odometry at
@@ -21,7 +21,18 @@ which is watched from outside:
   keyframes (from its status), the answer latency inside the daemon.
 
 Prints the figures; exit status 1 when a goal is missed (memory growth
-< 20 MB, no update slower than 10x the median, every pose answered).
+< 20 MB, no update slower than 10x the median, every pose answered, no
+keyframe dropped).
+
+Why these goals: the daemon runs for as long as the robot works, unattended.
+Its memory must level off once the smoother's window is full (a steady leak
+shows as growth between the start and the end of the hour; 20 MB leaves room
+for allocator noise, not for a leak that would reach gigabytes in days). A
+fixed-lag smoother's work per update must not grow with the session: the
+window slides, so the slowest update stays within 10x the median (a
+solve that grows with history shows here long before it stalls the
+keyframes). And keeping up means nothing is lost: every device pose gets its
+footprint and no keyframe is dropped.
 
 Usage: python scripts/long_run.py [--minutes 60] [--rate 12] [--seed 0] [--out DIR] [--session DIR]
 """
