@@ -18,6 +18,7 @@ Every import counts, lazy ones (inside functions) and ``TYPE_CHECKING`` ones inc
 from __future__ import annotations
 
 import ast
+import tomllib
 from pathlib import Path
 
 from tests.support.paths import ROOT
@@ -155,3 +156,10 @@ def test_the_rule_catches_an_upward_and_a_cyclic_import():
     assert any("estimator.core.poses imports estimator.wire.daemon" in line for line in layer_violations(graph))
     graph["estimator.wire.daemon"] = graph["estimator.wire.daemon"] | {"estimator.core.poses"}
     assert any({"estimator.core.poses", "estimator.wire.daemon"} <= set(c) for c in _cycles(graph))
+
+
+def test_every_package_ships():
+    """A plain (not editable) install carries every subpackage: pyproject lists them one by one."""
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {_module_name(p.parent) for pkg in PACKAGES for p in (ROOT / pkg).rglob("__init__.py")}
+    assert found - listed == set()
