@@ -21,10 +21,10 @@ import time
 import numpy as np
 import pytest
 
-from estimator.wire import daemon as dm
 from estimator.wire.run import make_estimator
 from estimator.core import poses
 from estimator.wire import zenoh_io as zio
+from estimator.wire.inputs import MAX_PAYLOAD
 from estimator.core.kinematics import RobotModel
 from tests.reliability.rel_util import Client, mutate, running_daemon, valid_payloads
 
@@ -58,7 +58,7 @@ def test_fuzzed_inputs_never_stop_the_daemon(rover_config, tmp_path, caplog, kin
                 others = [p for k in zio.INPUT_KEYS if k != key for p in valid_payloads(k, rng, joints, 2)]
                 for i in range(PER_KEY):
                     if i < OVERSIZE:
-                        name, payload = "oversize", seeds[0] + bytes(dm.MAX_PAYLOAD)
+                        name, payload = "oversize", seeds[0] + bytes(MAX_PAYLOAD)
                     else:
                         name, payload = mutate(seeds[i % len(seeds)], rng, others)
                     mutations[name] = mutations.get(name, 0) + 1

@@ -39,6 +39,7 @@ from estimator.core.interface import Estimator
 from estimator.solve.passthrough import PassThroughEstimator
 from estimator.wire.run import make_estimator
 from estimator.wire import zenoh_io as zio
+from estimator.wire.inputs import CLOCK_RESET, CLOCK_RESET_RUN
 from estimator.io.calibfile import read_calibration
 from tests.reliability.rel_util import (
     Client,
@@ -209,7 +210,7 @@ def test_the_input_clock_steps_back(rover_config, scene, scene_calibration, tmp_
             client.close()
     # Answered again within CLOCK_RESET_RUN poses (a small step) or at once (a large one), and right.
     missing = [s for s in after if round(s, 6) not in got]
-    assert len(missing) <= (dm.CLOCK_RESET_RUN - 1 if back < dm.CLOCK_RESET else 0), missing
+    assert len(missing) <= (CLOCK_RESET_RUN - 1 if back < CLOCK_RESET else 0), missing
     assert missing == after[:len(missing)]
     assert max(scene.error(a) for a in got.values()) < TOL
     assert status["notes"]["device/pose"]["clock_reset"] == 1
@@ -228,6 +229,7 @@ HAMMER = textwrap.dedent("""
     from estimator.wire import daemon as dm
     from estimator.wire import zenoh_io as zio
     from estimator.config import Config
+    from estimator.solve.passthrough import PassThroughEstimator
 
     config = Config.from_yaml(sys.argv[1])
     path = Path(sys.argv[2])
