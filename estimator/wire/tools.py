@@ -23,7 +23,6 @@ import json
 import logging
 import math
 import queue
-import shutil
 import signal
 import threading
 import time
@@ -34,15 +33,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 import zenoh
 import zenoh.ext
 from rosbags.highlevel import AnyReader
-from rosbags.rosbag2 import StoragePlugin, Writer
 
 from estimator.io import messages as msgs
+from estimator.io.bags import SplitBagWriter
 from estimator.wire import zenoh_io as zio
-from estimator.core.files import atomic_write_text
 from estimator.config import Config, TopicsConfig
 from estimator.errors import ConfigError, SessionError
 
@@ -274,119 +271,6 @@ def main_replay(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- record
 
 
-class SplitBagWriter:
-    """A rosbag2 MCAP session written in closed splits, readable after a crash.
-
-    Finished splits ``<out>/<name>_<i>.mcap`` are listed in ``metadata.yaml``
-    (rewritten atomically after each one); the open split is written inside
-    ``<out>/.partial/`` and moved into place when closed.
-
-    Args:
-        out: the session folder to create (must not exist, or be empty).
-        split_every: close a split after this many seconds [s]; 0 = one file,
-            closed at the end only.
-    """
-
-    def __init__(self, out: str | Path, split_every: float = 5.0) -> None:
-        self.out = Path(out)
-        if self.out.exists() and (not self.out.is_dir() or any(self.out.iterdir())):
-            raise SessionError(f"{self.out} exists already: will not overwrite a session")
-        self.out.mkdir(parents=True, exist_ok=True)
-        self.split_every = float(split_every)
-        self._partial = self.out / ".partial"
-        self._writer: Writer | None = None
-        self._conns: dict[tuple[str, str], object] = {}
-        self._index = 0
-        self._opened_at = 0.0
-        self._files: list[dict[str, Any]] = []  # the closed splits, as metadata.yaml lists them
-        self._topics: dict[tuple[str, str], dict[str, Any]] = {}
-        self.count = 0
-        self._write_metadata()
-
-    def _open_split(self) -> None:
-        self._partial.mkdir(exist_ok=True)
-        folder = self._partial / f"{self.out.name}_{self._index}"
-        if folder.exists():
-            shutil.rmtree(folder)
-        self._writer = Writer(folder, version=9, storage_plugin=StoragePlugin.MCAP)
-        self._writer.open()
-        self._conns = {}
-        self._opened_at = time.monotonic()
-
-    def write(self, topic: str, msgtype: str, t_ns: int, raw: bytes) -> None:
-        """One message at a log time [ns]."""
-        if self._writer is None:
-            self._open_split()
-        assert self._writer is not None
-        conn = self._conns.get((topic, msgtype))
-        if conn is None:
-            conn = self._writer.add_connection(topic, msgtype, typestore=msgs.TYPESTORE)
-            self._conns[(topic, msgtype)] = conn
-        self._writer.write(conn, max(0, int(t_ns)), raw)
-        self.count += 1
-
-    @property
-    def files(self) -> int:
-        """Storage files closed so far."""
-        return len(self._files)
-
-    def due(self) -> bool:
-        """True when the open split is older than ``split_every``."""
-        return (self._writer is not None and self.split_every > 0
-                and time.monotonic() - self._opened_at >= self.split_every)
-
-    def close_split(self) -> None:
-        """Finish the open split, move it into place and list it in metadata.yaml."""
-        if self._writer is None:
-            return
-        writer, self._writer = self._writer, None
-        writer.close()
-        folder = Path(writer.path)
-        meta = yaml.safe_load((folder / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-        name = f"{self.out.name}_{self._index}.mcap"
-        (folder / f"{folder.name}.mcap").replace(self.out / name)
-        shutil.rmtree(folder, ignore_errors=True)
-        for entry in meta["topics_with_message_count"]:
-            tm = entry["topic_metadata"]
-            key = (tm["name"], tm["type"])
-            if key in self._topics:
-                self._topics[key]["message_count"] += entry["message_count"]
-            else:
-                self._topics[key] = {"topic_metadata": tm, "message_count": entry["message_count"]}
-        file_entry = dict(meta["files"][0])
-        file_entry["path"] = name
-        self._files.append(file_entry)
-        self._index += 1
-        self._write_metadata()
-
-    def _write_metadata(self) -> None:
-        start = min((f["starting_time"]["nanoseconds_since_epoch"] for f in self._files), default=0)
-        end = max((f["starting_time"]["nanoseconds_since_epoch"] + f["duration"]["nanoseconds"]
-                   for f in self._files), default=0)
-        info = {
-            "version": 9,
-            "storage_identifier": "mcap",
-            "relative_file_paths": [f["path"] for f in self._files],
-            "duration": {"nanoseconds": max(0, end - start)},
-            "starting_time": {"nanoseconds_since_epoch": start},
-            "message_count": sum(f["message_count"] for f in self._files),
-            "topics_with_message_count": list(self._topics.values()),
-            "compression_format": "",
-            "compression_mode": "",
-            "files": self._files,
-            "custom_data": None,
-            "ros_distro": "rosbags",
-        }
-        atomic_write_text(self.out / "metadata.yaml",
-                          yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False))
-
-    def close(self) -> Path:
-        """Finish the last split; the session folder is complete."""
-        self.close_split()
-        shutil.rmtree(self._partial, ignore_errors=True)
-        return self.out
-
-
 @dataclass
 class RecordResult:
     """What a recording wrote."""
@@ -409,7 +293,7 @@ class Recorder:
         out: the session folder to create.
         keys: the prefix.
         topics: the config's topic names (the inputs are written under them).
-        split_every: seconds per storage file (see ``SplitBagWriter``).
+        split_every: seconds per storage file (see ``io.bags.SplitBagWriter``).
     """
 
     def __init__(self, zsession: zenoh.Session, out: str | Path, keys: zio.Keys,
