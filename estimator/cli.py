@@ -22,9 +22,9 @@ COMMANDS = [
     ("smooth", "estimator.solve.smooth", "offline smoothing: the corrected footprint trajectory in map"),
     ("evaluate", "estimator.sim.evaluate", "footprint and calibration errors of a simulated session"),
     ("run", "estimator.wire.run", "the online estimator daemon over Zenoh"),
-    ("replay", "estimator.wire.tools", "publish a session over Zenoh with its timing"),
-    ("record", "estimator.wire.tools", "write what is on the slamcal keys to rosbag2 MCAP"),
-    ("echo", "estimator.wire.tools", "print decoded messages on a Zenoh key"),
+    ("replay", "estimator.wire.replay", "publish a session over Zenoh with its timing"),
+    ("record", "estimator.wire.record", "write what is on the slamcal keys to rosbag2 MCAP"),
+    ("echo", "estimator.wire.echo", "print decoded messages on a Zenoh key"),
     ("import", "estimator.timing.importing", "two plain trajectories (TUM or CSV) into a session"),
 ]
 

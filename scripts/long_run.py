@@ -153,7 +153,7 @@ def serve(config_path: Path, calibration: Path | None, listen: str, state_file: 
     from estimator.io.calibfile import read_calibration
     from estimator.config import Config
     from estimator.solve.online import OnlineEstimator
-    from estimator.wire.tools import install_stop_handlers
+    from estimator.wire.common import install_stop_handlers
 
     config = Config.from_yaml(config_path)
     cal = read_calibration(calibration) if calibration is not None else None
@@ -249,7 +249,7 @@ def long_run(session_folder: Path, rate: float, out: Path, calibration: Path | N
     from estimator.solve import graph as g
     from estimator.io import messages as msgs
     from estimator.wire import zenoh_io as zio
-    from estimator.wire import tools as zt
+    from estimator.wire import replay as zt
     from estimator.config import ZenohConfig
     from estimator.sim.simulate import load_truth
 

@@ -25,7 +25,8 @@ from estimator.wire.run import ESTIMATORS, make_estimator
 from estimator.io import messages as msgs
 from estimator.core import poses
 from estimator.wire import zenoh_io as zio
-from estimator.wire import tools as zt
+from estimator.wire import echo as zecho
+from estimator.wire import replay as zt
 from estimator.io.bags import SessionWriter
 from estimator.core.calibration import Calibration
 from estimator.io.calibfile import read_calibration, write_calibration
@@ -380,7 +381,7 @@ def test_calibration_is_latched_for_late_joiners(config, tmp_path, calib_file):
             while not replies and time.monotonic() < deadline:  # the queryable's declaration travels too
                 replies = [r.ok for r in late.get(keys.calibration, timeout=1.0) if r.ok is not None]
             lines: list[str] = []
-            zt.echo(late, "calibration", keys, lines.append, count=1, timeout=3.0)
+            zecho.echo(late, "calibration", keys, lines.append, count=1, timeout=3.0)
         finally:
             zio.close_quietly(late)
     assert len(replies) == 1

@@ -27,7 +27,7 @@ from estimator.solve import graph as g
 from estimator.io import messages as msgs
 from estimator.core import poses
 from estimator.wire import zenoh_io as zio
-from estimator.wire import tools as zt
+from estimator.wire import replay as zt
 from estimator.io.calibfile import read_calibration
 from estimator.config import Config
 from estimator.core.kinematics import RobotModel

@@ -20,8 +20,10 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 
 from estimator.io import messages as msgs
 from estimator.wire import zenoh_io as zio
-from estimator.wire import tools as zt
-from estimator.io.bags import SessionWriter
+from estimator.wire import echo as zecho
+from estimator.wire import record as zrec
+from estimator.wire import replay as zt
+from estimator.io.bags import SessionWriter, SplitBagWriter
 from estimator.config import TopicsConfig, ZenohConfig
 from estimator.errors import ConfigError, SessionError
 
@@ -168,7 +170,7 @@ def test_replay_record_round_trip_loses_nothing(tmp_path, peers, storage):
     a, b, _ = peers
     session = write_session(tmp_path / "in", n=40, storage=storage)
     keys = zio.Keys("slamcal")
-    recorder = zt.Recorder(a, tmp_path / "rec", keys, split_every=0.1)
+    recorder = zrec.Recorder(a, tmp_path / "rec", keys, split_every=0.1)
     recorder.start()
     try:
         result = zt.replay(session, keys, 2.0, b, wait_subscribers=3.0)
@@ -245,13 +247,13 @@ def test_record_refuses_an_existing_session(tmp_path):
     (tmp_path / "rec").mkdir()
     (tmp_path / "rec" / "metadata.yaml").write_text("x")
     with pytest.raises(SessionError, match="exists"):
-        zt.SplitBagWriter(tmp_path / "rec")
+        SplitBagWriter(tmp_path / "rec")
 
 
 def test_record_stores_json_status_and_odd_payloads(tmp_path, peers):
     a, b, _ = peers
     keys = zio.Keys("slamcal")
-    recorder = zt.Recorder(a, tmp_path / "rec", keys, split_every=0)
+    recorder = zrec.Recorder(a, tmp_path / "rec", keys, split_every=0)
     recorder.start()
     pubs = [b.declare_publisher(k) for k in (keys.status, keys.device_pose, keys.key("mystery/blob"))]
     try:
@@ -269,7 +271,7 @@ def test_record_stores_json_status_and_odd_payloads(tmp_path, peers):
     assert result.skipped == {"mystery/blob": 1}
     got = read_raw(result.path)
     assert got["/device/pose"] == [b"\x00\x01\x00\x00garbage"]  # recorded as received
-    status = msgs.TYPESTORE.deserialize_cdr(got["/status"][0], zt.STRING)
+    status = msgs.TYPESTORE.deserialize_cdr(got["/status"][0], zrec.STRING)
     assert status.data == '{"uptime_s": 1.5}'
 
 
@@ -343,7 +345,7 @@ def _echo_in_thread(session: zenoh.Session, key: str, keys: zio.Keys, **kw):
     lines: list[str] = []
     ready = threading.Event()
     box: dict[str, int] = {}
-    th = threading.Thread(target=lambda: box.setdefault("n", zt.echo(session, key, keys, lines.append,
+    th = threading.Thread(target=lambda: box.setdefault("n", zecho.echo(session, key, keys, lines.append,
                                                                       ready=ready, **kw)))
     th.start()
     assert ready.wait(5)
@@ -376,7 +378,7 @@ def test_echo_gets_the_latched_calibration_at_once(peers):
     pub.put(msgs.encode_pose_with_covariance(3.0, "Head", np.array([0.09, 0.0, 0.1]), np.array([0.5, -0.5, -0.5, 0.5]), cov))
     try:
         lines: list[str] = []
-        n = zt.echo(b, "calibration", keys, lines.append, count=1, timeout=5.0)
+        n = zecho.echo(b, "calibration", keys, lines.append, count=1, timeout=5.0)
     finally:
         pub.undeclare()
     assert n == 1
@@ -386,10 +388,10 @@ def test_echo_gets_the_latched_calibration_at_once(peers):
 
 
 def test_format_message_never_raises_on_bad_payloads():
-    assert "error" in zt.format_message(msgs.POSE_STAMPED, b"\x00\x01\x00\x00zz")
-    assert zt.format_message(None, b'{"a": 1,\n "b": 2}', "application/json") == '{"a": 1, "b": 2}'
-    assert "bytes: 2" in zt.format_message(None, b"\xff\xfe", "zenoh/bytes")
-    line = zt.format_message(msgs.JOINT_STATE, msgs.encode_joint_state(2.0, ["pan"], np.array([0.5])))
+    assert "error" in zecho.format_message(msgs.POSE_STAMPED, b"\x00\x01\x00\x00zz")
+    assert zecho.format_message(None, b'{"a": 1,\n "b": 2}', "application/json") == '{"a": 1, "b": 2}'
+    assert "bytes: 2" in zecho.format_message(None, b"\xff\xfe", "zenoh/bytes")
+    line = zecho.format_message(msgs.JOINT_STATE, msgs.encode_joint_state(2.0, ["pan"], np.array([0.5])))
     assert yaml.safe_load(line) == {"stamp": 2.0, "names": ["pan"], "position": [0.5]}
-    line = zt.format_message(msgs.PLANE, msgs.encode_plane(np.array([0.0, 1.0, 0.0, -1.2])))
+    line = zecho.format_message(msgs.PLANE, msgs.encode_plane(np.array([0.0, 1.0, 0.0, -1.2])))
     assert yaml.safe_load(line) == {"coef": [0.0, 1.0, 0.0, -1.2]}

@@ -11,7 +11,7 @@ With nothing but the install, into ``--out DIR`` (default: a new temporary folde
 3. the daemon (``estimator.wire.daemon.run_daemon`` with the online estimator, in a
    thread) on Zenoh: a peer listening on loopback on a free TCP port,
    multicast scouting off; a second peer replays the swing session into it
-   (``estimator.wire.tools.replay``, ``--rate`` times real time) and collects
+   (``estimator.wire.replay.replay``, ``--rate`` times real time) and collects
    every footprint on ``<prefix>/footprint/pose`` (-> ``daemon.tum``);
 4. the same swing session smoothed offline (``estimator.solve.smooth``, ->
    ``traj.tum``) and left uncorrected (the calibration's X, no adjustment, ->
@@ -122,7 +122,7 @@ def _daemon_footprints(folder: Path, config: Config, calibration: Calibration, r
     from estimator.io import messages as msgs
     from estimator.core import poses
     from estimator.wire import zenoh_io as zio
-    from estimator.wire import tools as zt
+    from estimator.wire import replay as zt
     from estimator.config import ZenohConfig
     from estimator.solve.online import OnlineEstimator
 

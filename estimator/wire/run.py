@@ -19,7 +19,7 @@ from estimator.errors import ConfigError
 from estimator.io.calibfile import read_calibration
 from estimator.solve.passthrough import PassThroughEstimator
 from estimator.wire.daemon import run_daemon
-from estimator.wire.tools import add_common_arguments, config_from_args, install_stop_handlers, keys_from_args
+from estimator.wire.common import add_common_arguments, config_from_args, install_stop_handlers, keys_from_args
 
 
 ESTIMATORS = ("pass-through", "online")

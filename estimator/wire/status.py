@@ -369,4 +369,5 @@ def build_status(snap: StatusSnapshot) -> dict[str, Any]:
     }, nonfinite_as_none=True)
 
 
-__all__ = ["LATENCY_WINDOW", "LOG_PERIOD", "LOUD_NOTES", "Counters", "LogLine", "StatusSnapshot", "build_status", "by_key", "calibration_status", "latency_ms"]
+__all__ = ["LATENCY_WINDOW", "LOG_PERIOD", "LOUD_NOTES", "Counters", "LogLine", "StatusSnapshot", "build_status",
+           "by_key", "calibration_status", "latency_ms"]

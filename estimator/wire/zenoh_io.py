@@ -1,6 +1,7 @@
 """Zenoh at slamcal's edge: sessions, the contract's keys, encodings, latched values.
 
-Keys (CONTRACT.md, "Zenoh keys") live under a prefix, ``slamcal`` by default:
+Keys (the interface reference, docs/interface.md) live under a prefix,
+``slamcal`` by default:
 
 =========================  =====  ==============================================
 key                        dir    type

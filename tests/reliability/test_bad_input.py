@@ -33,7 +33,7 @@ from estimator.sim import evaluate as ev
 from estimator.io import messages as msgs
 from estimator.solve import smooth as sm
 from estimator.wire import zenoh_io as zio
-from estimator.wire import tools as zt
+from estimator.wire import replay as zt
 from estimator.io.calibfile import read_calibration, write_calibration
 from estimator.config import Config
 from estimator.io.session import read_session

@@ -32,7 +32,8 @@ from rosbags.highlevel import AnyReader
 from estimator.wire.run import make_estimator
 from estimator.io import messages as msgs
 from estimator.wire import zenoh_io as zio
-from estimator.wire import tools as zt
+from estimator.wire import record as zrec
+from estimator.wire import replay as zt
 from tests.reliability.rel_util import NO_SCOUTING, ROOT, Client, free_port, running_daemon, sim_config, subprocess_env
 
 
@@ -59,7 +60,7 @@ def test_everything_published_while_recording_is_in_the_file(simulated, tmp_path
         stop = threading.Event()
         ready = threading.Event()
         box: dict = {}
-        th = threading.Thread(target=lambda: box.setdefault("result", zt.record(
+        th = threading.Thread(target=lambda: box.setdefault("result", zrec.record(
             recorder_session, tmp_path / "rec", keys, topics=config.topics, stop=stop, split_every=0.1, ready=ready)))
         th.start()
         assert ready.wait(5)
@@ -99,7 +100,7 @@ def test_everything_published_while_recording_is_in_the_file(simulated, tmp_path
     # Every output the daemon published while the recording ran.
     assert rec.counts["footprint/pose"] == report.outputs["footprint/pose"] == len(got["/footprint/pose"])
     assert rec.counts["notes/json"] == 200 and len(got["/notes/json"]) == 200
-    assert [json.loads(msgs.TYPESTORE.deserialize_cdr(r, zt.STRING).data)["i"] for r in got["/notes/json"]] == list(range(200))
+    assert [json.loads(msgs.TYPESTORE.deserialize_cdr(r, zrec.STRING).data)["i"] for r in got["/notes/json"]] == list(range(200))
     assert rec.skipped == {"mystery/blob": 200}
     assert rec.counts["status"] >= 1 and rec.counts["calibration"] >= 1
     total = sum(rec.counts.values())

@@ -31,7 +31,7 @@ from estimator.solve import graph as g
 from estimator.io import messages as msgs
 from estimator.core import poses
 from estimator.solve import smooth as sm
-from estimator.wire import tools as zt
+from estimator.wire import replay as zt
 from estimator.io.bags import SessionWriter
 from estimator.config import Config
 from estimator.solve.online import OnlineEstimator
