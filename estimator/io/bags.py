@@ -90,7 +90,7 @@ class SessionWriter:
 
     def device_pose(self, topic: str, stamp: float, frame_id: str, translation: np.ndarray,
                     quat_xyzw: np.ndarray, log_time: float | None = None) -> None:
-        """A PoseStamped (``T_map_device``)."""
+        """A PoseStamped (``map_T_device``)."""
         raw = msgs.encode_pose_stamped(stamp, frame_id, translation, quat_xyzw)
         self.write_raw(topic, msgs.POSE_STAMPED, stamp if log_time is None else log_time, raw)
 
@@ -102,7 +102,7 @@ class SessionWriter:
 
     def odometry(self, topic: str, stamp: float, frame_id: str, child_frame_id: str,
                  translation: np.ndarray, quat_xyzw: np.ndarray, log_time: float | None = None) -> None:
-        """An Odometry (``T_odom_footprint``)."""
+        """An Odometry (``odom_T_footprint``)."""
         raw = msgs.encode_odometry(stamp, frame_id, child_frame_id, translation, quat_xyzw)
         self.write_raw(topic, msgs.ODOMETRY, stamp if log_time is None else log_time, raw)
 

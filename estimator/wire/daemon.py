@@ -308,11 +308,11 @@ class Daemon:
 
     def _publish_footprint(self, answer: FootprintEstimate, t_recv: float) -> bool:
         try:
-            T = np.asarray(answer.map_T_footprint, dtype=float)
+            map_T_footprint = np.asarray(answer.map_T_footprint, dtype=float)
             cov = np.asarray(answer.covariance_ros, dtype=float).reshape(6, 6)
-            if not (np.isfinite(T).all() and np.isfinite(cov).all()):
+            if not (np.isfinite(map_T_footprint).all() and np.isfinite(cov).all()):
                 raise ValueError("map_T_footprint or its covariance not finite")
-            t, q = poses.tq_from_matrix(T)
+            t, q = poses.tq_from_matrix(map_T_footprint)
             payload = msgs.encode_pose_with_covariance(answer.stamp, answer.frame_id, t, q, cov)
         except Exception as exc:  # noqa: BLE001 - a bad answer is the estimator's error
             self.counts.count_estimator_error("on_device_pose", f"on_device_pose: bad answer: {exc}")
@@ -330,11 +330,11 @@ class Daemon:
         if cal is None:
             return
         try:
-            X = np.asarray(cal.mount_T_device, dtype=float)
+            mount_T_device = np.asarray(cal.mount_T_device, dtype=float)
             cov = np.asarray(cal.covariance_ros, dtype=float).reshape(6, 6)
-            if not (np.all(np.isfinite(X)) and np.all(np.isfinite(cov))):
-                raise ValueError("X or its covariance not finite")
-            t, q = poses.to_tq(X)
+            if not (np.all(np.isfinite(mount_T_device)) and np.all(np.isfinite(cov))):
+                raise ValueError("X or its covariance not finite")  # the status' last_error: keep the words
+            t, q = poses.to_tq(mount_T_device)
             payload = msgs.encode_pose_with_covariance(cal.stamp, cal.mount_frame, t, q, cov)
             attachment = None if cal.timing is None else json.dumps(to_plain(cal.timing, nonfinite_as_none=True)).encode()
         except Exception as exc:  # noqa: BLE001
