@@ -14,8 +14,9 @@ Keys (the interface reference, docs/interface.md): inputs
 ``zenoh.ext`` advanced subscriber with history or a plain ``get``) and
 ``<prefix>/status`` (its fields: ``wire.status``).
 
-Log: every rejection and note is logged too, at most every ``LOG_PERIOD``
-seconds per key and reason (``wire.status``).
+Log: every rejection and note is logged too, the first of each key and
+reason with its detail, then a count at most every ``wire.status.LOG_PERIOD``
+seconds.
 
 State file: ``wire.state`` (what it holds, how it is written); the daemon
 saves it every ``daemon.state_period`` seconds and at SIGTERM/SIGINT, and

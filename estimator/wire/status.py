@@ -23,7 +23,7 @@ field                    meaning
                          ``io.validate`` (``nan``, ``quaternion_not_unit``,
                          ``duplicate_stamp``, ``out_of_order``, ...) plus
                          ``decode_error`` (not a CDR message of the key's type,
-                         or larger than ``wire.daemon.MAX_PAYLOAD``),
+                         or larger than ``wire.inputs.MAX_PAYLOAD``),
                          ``wrong_type`` (the encoding names another type or is
                          not CDR), ``queue_full`` (the worker fell behind),
                          ``invalid`` (dropped without a named reason) and
