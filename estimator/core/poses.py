@@ -1,9 +1,18 @@
-"""Batches of rigid transforms as (N, 4, 4) arrays, and their conversions.
+"""Rigid transforms and rotations: (N, 4, 4) batches, quaternion batches, single poses in plain floats.
 
-Single poses inside graphs are ``gtsam.Pose3``; whole trajectories are numpy
-batches so that 100k-pose sessions stay vectorised. Rotation algebra on the
-batches is scipy's ``Rotation`` (quaternions are always named with their
-order: ``quat_xyzw`` is ROS's and scipy's, gtsam's constructor is w-first).
+Three paths, one library:
+
+- batches of transforms as (N, 4, 4) arrays (whole trajectories: 100k-pose
+  sessions stay vectorised), their algebra through scipy's ``Rotation``;
+- batches of unit quaternions (..., 4) xyzw in plain numpy (``quat_mul``,
+  ``quat_log``, ...): the timing search composes many small batches, where
+  building a ``Rotation`` per batch would cost more than the products;
+- single poses on the daemon's per-pose path (``matrix_from_tq``,
+  ``tq_from_matrix``, ``quat_angle_between``): Python floats and ``math``.
+
+Single poses inside graphs are ``gtsam.Pose3``. Quaternions are always named
+with their order: ``quat_xyzw`` is ROS's and scipy's, gtsam's constructor is
+w-first. Angles are in radians, translations in metres.
 """
 
 from __future__ import annotations
@@ -14,6 +23,9 @@ from typing import Any
 import gtsam
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
+
+
+# --------------------------------------------------------------------------- transform batches (N, 4, 4)
 
 
 def from_tq(translation: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
@@ -102,7 +114,93 @@ def angle_between(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
     return np.arccos(cos)
 
 
-# Single poses on the per-pose path: plain float math, a tenth of numpy's call overhead.
+# --------------------------------------------------------------------------- quaternion batches (xyzw)
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton products ``a * b`` of quaternions (..., 4) xyzw (broadcasting)."""
+    ax, ay, az, aw = np.moveaxis(np.asarray(a), -1, 0)
+    bx, by, bz, bw = np.moveaxis(np.asarray(b), -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    """The inverses of unit quaternions (..., 4) xyzw."""
+    return np.asarray(q) * np.array([-1.0, -1.0, -1.0, 1.0])
+
+
+def quat_log(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) [rad] of unit quaternions (..., 4) xyzw (angle <= pi)."""
+    q = np.asarray(q)
+    q = np.where(q[..., 3:4] < 0, -q, q)
+    v = q[..., :3]
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    w = q[..., 3:4]
+    angle = 2.0 * np.arctan2(n, w)
+    scale = np.where(n > 1e-12, angle / np.maximum(n, 1e-300), 2.0 / np.maximum(w, 1e-300))
+    return v * scale
+
+
+def quat_exp(rotvec: np.ndarray) -> np.ndarray:
+    """Unit quaternions (..., 4) xyzw of rotation vectors (..., 3) [rad]."""
+    rotvec = np.asarray(rotvec, dtype=float)
+    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    k = np.where(angle > 1e-12, np.sin(half) / np.maximum(angle, 1e-300), 0.5)
+    return np.concatenate([rotvec * k, np.cos(half)], axis=-1)
+
+
+def quat_angle(q: np.ndarray) -> np.ndarray:
+    """Rotation angles (...,) [rad] of unit quaternions (..., 4) xyzw, in [0, pi]."""
+    q = np.asarray(q)
+    return 2.0 * np.arctan2(np.linalg.norm(q[..., :3], axis=-1), np.abs(q[..., 3]))
+
+
+def quat_unwrap(q: np.ndarray) -> np.ndarray:
+    """A sequence of quaternions (N, 4) xyzw with signs chosen so that neighbours lie on one hemisphere.
+
+    Each quaternion keeps its rotation; ``q[k]`` and ``q[k + 1]`` then have a
+    non-negative dot product (the shorter way between them), as ``quat_slerp`` needs.
+    """
+    if len(q) <= 1:
+        return q
+    dots = np.einsum("ij,ij->i", q[1:], q[:-1])
+    sign = np.ones(len(q))
+    sign[1:] = np.cumprod(np.where(dots < 0, -1.0, 1.0))
+    return q * sign[:, None]
+
+
+def quat_slerp(q0: np.ndarray, q1: np.ndarray, frac: np.ndarray) -> np.ndarray:
+    """Spherical interpolation between unit quaternions (N, 4) xyzw at fractions (N,) in [0, 1].
+
+    ``q0`` and ``q1`` are taken as they are (no sign flip): pass neighbours on
+    one hemisphere (``quat_unwrap``) for the shorter arc. Returns (N, 4), unit length.
+    """
+    dot = np.clip(np.einsum("ij,ij->i", q0, q1), -1.0, 1.0)
+    theta = np.arccos(dot)
+    s = np.sin(theta)
+    small = s < 1e-9
+    s_safe = np.where(small, 1.0, s)
+    w0 = np.where(small, 1.0 - frac, np.sin((1.0 - frac) * theta) / s_safe)
+    w1 = np.where(small, frac, np.sin(frac * theta) / s_safe)
+    q = w0[:, None] * q0 + w1[:, None] * q1
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return q
+
+
+def max_angle_from_first(quat_xyzw: np.ndarray) -> float:
+    """How far [rad] a sequence of orientations (N, 4) xyzw turns from its first one, at most (0 for N < 2)."""
+    q = np.asarray(quat_xyzw, dtype=float)
+    if len(q) < 2:
+        return 0.0
+    return float(np.max(quat_angle(quat_mul(quat_conj(q[:1]), q))))
+
+
+# --------------------------------------------------------------------------- single poses (plain floats)
+# The daemon's per-pose path: Python floats and ``math``, no numpy call per element.
 
 
 def matrix_from_tq(translation: Any, quat_xyzw: Any) -> np.ndarray:
@@ -114,6 +212,12 @@ def matrix_from_tq(translation: Any, quat_xyzw: Any) -> np.ndarray:
     out[2] = (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y), float(translation[2]))
     out[3] = (0.0, 0.0, 0.0, 1.0)
     return out
+
+
+def quat_angle_between(q1: Any, q2: Any) -> float:
+    """Rotation angle [rad] between two unit quaternions xyzw, either order (plain math: the per-pose path)."""
+    dot = abs(q1[0] * q2[0] + q1[1] * q2[1] + q1[2] * q2[2] + q1[3] * q2[3])
+    return 2.0 * math.acos(min(1.0, dot))
 
 
 def tq_from_matrix(T: np.ndarray) -> tuple[list[float], list[float]]:
