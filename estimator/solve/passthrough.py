@@ -29,15 +29,6 @@ log = logging.getLogger(__name__)
 JOINTS_STOPPED = 1.0  # s without a joint state: hold-back stops waiting for them
 
 
-def _opt_float(value: Any) -> float | None:
-    """A finite float, or None."""
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        return None
-    return v if math.isfinite(v) else None
-
-
 def _X_matrix(calibration: Calibration) -> np.ndarray:
     return np.asarray(calibration.mount_T_device.matrix(), dtype=float)
 
@@ -86,9 +77,10 @@ class PassThroughEstimator:
             self.X_cov = np.diag([0.1**2] * 3 + [0.1**2] * 3)
             self.source = "identity"
         self._X_inv = poses.inverse(self.X)
-        # Robot stamps onto the device clock (CONTRACT: device - robot = time_offset); a joint state
-        # stamped u shows the joints of device time u + time_offset - joint_latency. From calib.yaml
-        # when it has them, else the config's time section.
+        # Robot stamps onto the device clock (the interface reference (docs/interface.md): device - robot
+        # = time_offset); a joint state stamped u shows the joints of device time u + time_offset -
+        # joint_latency. From calib.yaml when it has them (``Calibration.timing``), else the config's
+        # time section.
         # Buffers keep robot stamps as they came; ``shifts`` (one tuple, swapped at once when an
         # online estimate changes) puts them on the device clock when they are looked up.
         self.time_offset = float(config.time.offset)
@@ -96,12 +88,12 @@ class PassThroughEstimator:
         self.time_offset_std: float | None = None
         self.joint_latency_std: float | None = None
         self.timing_source = "config"
-        if calibration is not None and "time_offset" in calibration.extra:
-            extra = calibration.extra
-            self.time_offset = float(extra.get("time_offset") or 0.0)
-            self.joint_latency = float(extra.get("joint_latency") or 0.0)
-            self.time_offset_std = _opt_float(extra.get("time_offset_std"))
-            self.joint_latency_std = _opt_float(extra.get("joint_latency_std"))
+        timing = calibration.timing if calibration is not None else None
+        if timing is not None:
+            self.time_offset = timing.time_offset
+            self.joint_latency = timing.joint_latency
+            self.time_offset_std = timing.time_offset_std
+            self.joint_latency_std = timing.joint_latency_std
             self.timing_source = "calibration"
         self.shifts = Shifts(self.time_offset, self.time_offset - self.joint_latency)
         n = config.noise
