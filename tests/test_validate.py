@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from estimator.io import validate
 from estimator.config import ValidationConfig
+from estimator.core.events import Event
 from estimator.io.messages import JointValue, PlaneValue, PoseValue
 from estimator.core.samples import InputReport
 
@@ -196,13 +197,13 @@ def test_bad_plane_rejected(coef, reason):
 def test_duplicate_and_backward_stamps_dropped_gap_kept():
     report = InputReport()
     order = validate.StreamOrder("/joint_states", report, CFG)
-    assert order.check(1.0) == validate.OK
-    assert order.check(1.1) == validate.OK
-    assert order.check(1.1) == validate.DUPLICATE
-    assert order.check(1.05) == validate.OUT_OF_ORDER
+    assert order.check(1.0) == Event.OK
+    assert order.check(1.1) == Event.OK
+    assert order.check(1.1) == Event.DUPLICATE
+    assert order.check(1.05) == Event.OUT_OF_ORDER
     assert order.last_stamp == 1.1  # a dropped message leaves the state alone
-    assert order.check(1.2) == validate.OK
-    assert order.check(1.2 + CFG.max_gap + 0.01) == validate.GAP
+    assert order.check(1.2) == Event.OK
+    assert order.check(1.2 + CFG.max_gap + 0.01) == Event.GAP
     assert report.stamps("duplicate_stamp", "/joint_states") == [1.1]
     assert report.stamps("out_of_order", "/joint_states") == [1.05]
     assert report.stamps("gap", "/joint_states") == [1.2]  # where the silence began
@@ -213,7 +214,7 @@ def test_gap_exactly_max_gap_is_not_a_gap():
     report = InputReport()
     order = validate.StreamOrder("/odom", report, ValidationConfig(max_gap=0.25))
     order.check(1.0)
-    assert order.check(1.25) == validate.OK
+    assert order.check(1.25) == Event.OK
     assert not report.counts
 
 
@@ -249,7 +250,7 @@ def test_smooth_motion_has_no_jumps():
     report = InputReport()
     stamps, t, q = walk(3000)
     verdicts = run(validate.StreamOrder(TOPIC, report, CFG, jumps=True), stamps, t, q)
-    assert set(verdicts) == {validate.OK}
+    assert set(verdicts) == {Event.OK}
     assert not report.counts
 
 
@@ -267,10 +268,10 @@ def test_jump_away_and_return_marked_with_their_stamps(seed, noisy):
     report = InputReport()
     order = validate.StreamOrder(TOPIC, report, CFG, jumps=True)
     verdicts = run(order, stamps, t, q)
-    assert verdicts[i] == validate.JUMP and verdicts[j] == validate.RETURN
+    assert verdicts[i] == Event.JUMP and verdicts[j] == Event.RETURN
     assert report.stamps("relocalization_jump", TOPIC) == [stamps[i]]
     assert report.stamps("relocalization_return", TOPIC) == [stamps[j]]
-    assert sum(v != validate.OK for v in verdicts) == 2
+    assert sum(v != Event.OK for v in verdicts) == 2
     assert not order.away
 
 
@@ -282,8 +283,8 @@ def test_permanent_relocalization_stays_away():
     report = InputReport()
     order = validate.StreamOrder(TOPIC, report, CFG, jumps=True)
     verdicts = run(order, stamps, t, q)
-    assert verdicts[100] == validate.JUMP and verdicts.count(validate.JUMP) == 1
-    assert validate.RETURN not in verdicts
+    assert verdicts[100] == Event.JUMP and verdicts.count(Event.JUMP) == 1
+    assert Event.RETURN not in verdicts
     assert order.away and order.away_since == stamps[100]
 
 
@@ -296,8 +297,8 @@ def test_two_jumps_then_one_return_to_the_first_frame():
     t[200:300], q[200:300] = shifted(M2, t[200:300], q[200:300])
     report = InputReport()
     verdicts = run(validate.StreamOrder(TOPIC, report, CFG, jumps=True), stamps, t, q)
-    assert [k for k, v in enumerate(verdicts) if v != validate.OK] == [100, 200, 300]
-    assert verdicts[300] == validate.RETURN
+    assert [k for k, v in enumerate(verdicts) if v != Event.OK] == [100, 200, 300]
+    assert verdicts[300] == Event.RETURN
     assert report.count("relocalization_jump") == 2 and report.count("relocalization_return") == 1
 
 
@@ -307,7 +308,7 @@ def test_a_small_rotation_jump_is_a_jump():
     q[50:] = (Rotation.from_rotvec([0, 0, 0.5]) * Rotation.from_quat(q[50:])).as_quat()
     report = InputReport()
     verdicts = run(validate.StreamOrder(TOPIC, report, CFG, jumps=True), stamps, t, q)
-    assert verdicts[50] == validate.JUMP
+    assert verdicts[50] == Event.JUMP
 
 
 def test_per_call_cost_is_microseconds():

@@ -22,7 +22,7 @@ class Rejection:
 
     topic: str
     stamp: float  # s, the message's own stamp (NaN when it had none)
-    reason: str  # a short, stable kind: "nan", "quaternion_far_from_unit", ...
+    reason: str  # a short, stable kind: an ``estimator.core.events.Reason`` ("nan", "quaternion_not_unit", ...)
     detail: str = ""
 
 
@@ -31,7 +31,8 @@ class InputReport:
     """Counts and examples of everything rejected, repaired or noticed at the boundary.
 
     ``rejections`` keeps every event (a session has few); ``counts`` is keyed
-    by (topic, reason).
+    by (topic, reason). Reasons are ``estimator.core.events.Reason`` members
+    (a member equals its string: counting and looking up by plain string work alike).
     """
 
     rejections: list[Rejection] = field(default_factory=list)
@@ -68,10 +69,10 @@ class InputReport:
         return "\n".join(lines)
 
     def as_dict(self) -> dict[str, dict[str, int]]:
-        """Counts as {topic: {reason: n}} (for YAML and status)."""
+        """Counts as {topic: {reason: n}}, plain strings (for YAML and status)."""
         out: dict[str, dict[str, int]] = {}
         for (topic, reason), n in sorted(self.counts.items()):
-            out.setdefault(topic, {})[reason] = n
+            out.setdefault(str(topic), {})[str(reason)] = n
         return out
 
 

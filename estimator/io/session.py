@@ -39,14 +39,15 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.serde import SerdeError
 
-from estimator.io import messages as msgs
-from estimator.core import poses
-from estimator.io import validate
 from estimator.config import Config, ValidationConfig
-from estimator.errors import SessionError
+from estimator.core import poses
+from estimator.core.events import DROPPED, Event, Reason
 from estimator.core.kinematics import RobotModel
-from estimator.io.messages import JointValue, PoseValue
 from estimator.core.samples import InputReport, Samples
+from estimator.errors import SessionError
+from estimator.io import messages as msgs
+from estimator.io import validate
+from estimator.io.messages import JointValue, PoseValue
 
 log = logging.getLogger(__name__)
 
@@ -66,12 +67,18 @@ class _Raw:
 
 
 @dataclass
-class _Stream:
-    """One topic's accepted values, sorted by stamp, without duplicate stamps."""
+class Stream:
+    """One topic's accepted values, sorted by stamp, without duplicate stamps.
 
-    stamps: np.ndarray  # (K,) s
-    values: list  # the validated values, one per stamp
-    verdicts: list[str]  # validate.StreamOrder verdicts (OK, GAP, JUMP, RETURN)
+    Attributes:
+        stamps: (K,) header stamps [s], strictly increasing, on the stream's own clock.
+        values: the validated values (``io.messages.PoseValue`` or ``JointValue``), one per stamp.
+        verdicts: the ``validate.StreamOrder`` verdict of each (``Event.OK``, ``GAP``, ``JUMP``, ``RETURN``).
+    """
+
+    stamps: np.ndarray
+    values: list
+    verdicts: list[Event]
 
 
 @dataclass
@@ -82,15 +89,15 @@ class SessionStreams:
     clock for joints, odometry and /mount/pose). ``log_minus_stamp`` holds,
     per topic, the median of (bag log time - header stamp) [s]: a recorder's
     receive clock against each sender's clock, the only hint a bag carries
-    of how its clocks relate (see ``estimator.timing.timesync``).
+    of how its clocks relate (see ``estimator.timing.offline``).
     """
 
     path: Path
     robot: RobotModel | None
-    device: _Stream
-    joints: _Stream | None
-    odom: _Stream | None
-    mount: _Stream | None
+    device: Stream
+    joints: Stream | None
+    odom: Stream | None
+    mount: Stream | None
     floor_times: np.ndarray | None  # (F,) bag log times [s] of the /floor messages; None: config floor or none
     floor_coefs: np.ndarray | None  # (F, 4)
     report: InputReport  # what reading, decoding and ordering rejected
@@ -158,9 +165,9 @@ def read_streams(path: str | Path, config: Config, robot: RobotModel | None = No
         )
     device = _order(device_values, topics.device_pose, report, vcfg, jumps=True)
 
-    joints: _Stream | None = None
-    odom: _Stream | None = None
-    mount: _Stream | None = None
+    joints: Stream | None = None
+    odom: Stream | None = None
+    mount: Stream | None = None
     if robot is not None:
         known = frozenset(robot.joint_names)
         joint_values = _decode(raw[topics.joint_states], topics.joint_states, deserialize, report,
@@ -168,7 +175,7 @@ def read_streams(path: str | Path, config: Config, robot: RobotModel | None = No
         if joint_values:
             joints = _order(joint_values, topics.joint_states, report, vcfg)
         else:
-            report.add(topics.joint_states, float("nan"), "no_messages",
+            report.add(topics.joint_states, float("nan"), Reason.NO_MESSAGES,
                        "no usable joint state: every joint keeps its standing pose")
         odom_values = _decode(raw[topics.odom], topics.odom, deserialize, report, msgs.pose_from_msg, vcfg,
                               log_minus_stamp=lag)
@@ -219,7 +226,7 @@ def align(streams: SessionStreams, config: Config, time_offset: float | None = N
 
     n = len(device.stamps)
     keep = np.ones(n, dtype=bool)
-    breaks = np.array([v != validate.OK for v in device.verdicts], dtype=bool)
+    breaks = np.array([v != Event.OK for v in device.verdicts], dtype=bool)
     _drop_inside_jumps(device, topics.device_pose, keep, report)
 
     stamps = device.stamps
@@ -228,15 +235,15 @@ def align(streams: SessionStreams, config: Config, time_offset: float | None = N
     joints = _shifted(streams.joints, joint_shift)
     odom = _shifted(streams.odom, time_offset)
     mount = _shifted(streams.mount, time_offset)
-    robot_streams: list[tuple[str, _Stream, str]] = []  # (topic, stream, span reason)
+    robot_streams: list[tuple[str, Stream, Reason]] = []  # (topic, stream, span reason)
     if robot is not None:
         if joints is not None:
-            robot_streams.append((topics.joint_states, joints, "outside_joint_span"))
+            robot_streams.append((topics.joint_states, joints, Reason.OUTSIDE_JOINT_SPAN))
         if odom is not None:
-            robot_streams.append((topics.odom, odom, "outside_joint_span"))
+            robot_streams.append((topics.odom, odom, Reason.OUTSIDE_JOINT_SPAN))
     else:
         assert mount is not None
-        robot_streams.append((topics.mount_pose, mount, "outside_mount_span"))
+        robot_streams.append((topics.mount_pose, mount, Reason.OUTSIDE_MOUNT_SPAN))
 
     for topic, stream, span_reason in robot_streams:
         _drop_unanswered(stamps, stream, topic, span_reason, topics.device_pose, keep, breaks, report, vcfg)
@@ -261,7 +268,7 @@ def align(streams: SessionStreams, config: Config, time_offset: float | None = N
     joint_names: tuple[str, ...] = ()
     joint_positions = None
     if robot is not None:
-        joint_names, joint_positions = _interpolate_joints(joints, at, joint_shift)
+        joint_names, joint_positions = interpolate_joints(joints, at, joint_shift)
         footprint_T_mount = robot.footprint_T_mount_batch(joint_names, joint_positions)
         if odom is not None:
             odom_T_footprint = _interpolate_poses(odom, at)
@@ -301,11 +308,11 @@ def align(streams: SessionStreams, config: Config, time_offset: float | None = N
     return samples
 
 
-def _shifted(stream: _Stream | None, shift: float) -> _Stream | None:
+def _shifted(stream: Stream | None, shift: float) -> Stream | None:
     """The stream with its stamps moved by ``shift`` [s] (values keep their own stamps)."""
     if stream is None or shift == 0.0:
         return stream
-    return _Stream(stream.stamps + shift, stream.values, stream.verdicts)
+    return Stream(stream.stamps + shift, stream.values, stream.verdicts)
 
 
 def _reason_totals(report: InputReport) -> dict[str, int]:
@@ -343,7 +350,7 @@ def _read_raw(path: Path, wanted: dict[str, str], report: InputReport) -> tuple[
                     raw[conn.topic].items.append((t_ns / 1e9, bytes(data), conn))
             if wrong:
                 for conn, t_ns, _ in reader.messages(connections=wrong):
-                    report.add(conn.topic, t_ns / 1e9, "wrong_type",
+                    report.add(conn.topic, t_ns / 1e9, Reason.WRONG_TYPE,
                                f"{conn.msgtype}, expected {wanted[conn.topic]}")
             typestore = reader.typestore
             is2 = reader.is2
@@ -377,7 +384,7 @@ def _decode(raw: _Raw, topic: str, deserialize: Deserializer, report: InputRepor
         try:
             value = convert(deserialize(data, raw.expected))
         except _DECODE_ERRORS as exc:
-            report.add(topic, log_time, "malformed",
+            report.add(topic, log_time, Reason.MALFORMED,
                        f"not a valid {raw.expected} ({type(exc).__name__}: {' '.join(str(exc).split())[:80]})")
             continue
         if is_joint:
@@ -392,49 +399,69 @@ def _decode(raw: _Raw, topic: str, deserialize: Deserializer, report: InputRepor
     return out
 
 
-def _order(values: list, topic: str, report: InputReport, vcfg: ValidationConfig, jumps: bool = False) -> _Stream:
+def _order(values: list, topic: str, report: InputReport, vcfg: ValidationConfig, jumps: bool = False) -> Stream:
     """Sort by header stamp, count out-of-order arrivals, drop duplicates, find gaps (and jumps)."""
     arrival = np.array([v.stamp for v in values])
     running = np.maximum.accumulate(arrival)
     late = np.flatnonzero(arrival[1:] < running[:-1]) + 1
     for i in late:
-        report.add(topic, float(arrival[i]), "out_of_order",
+        report.add(topic, float(arrival[i]), Reason.OUT_OF_ORDER,
                    f"arrived after stamp {running[i - 1]:.6f} s; reordered by stamp")
     order = np.argsort(arrival, kind="stable")
     checker = validate.StreamOrder(topic, report, vcfg, jumps=jumps)
     stamps: list[float] = []
     kept: list = []
-    verdicts: list[str] = []
+    verdicts: list[Event] = []
     for i in order:
         v = values[i]
         if jumps:
             verdict = checker.check(v.stamp, v.translation.tolist(), v.quat_xyzw.tolist())
         else:
             verdict = checker.check(v.stamp)
-        if verdict in validate.DROPPED:
+        if verdict in DROPPED:
             continue
         stamps.append(v.stamp)
         kept.append(v)
         verdicts.append(verdict)
-    return _Stream(np.array(stamps), kept, verdicts)
+    return Stream(np.array(stamps), kept, verdicts)
 
 
-def _drop_inside_jumps(device: _Stream, topic: str, keep: np.ndarray, report: InputReport) -> None:
-    """Drop the device poses between each jump away and its return (they are in a wrong map frame)."""
+def jump_stretches(device: Stream) -> list[tuple[int, int]]:
+    """The device poses in a wrong map frame: index ranges ``[start, end)``, each from a jump away to its return.
+
+    A relocalization jump (``Event.JUMP``) moves the device's map frame until
+    the device finds its old map again (``Event.RETURN``, the first pose back
+    in it, so ``end`` is outside the range); a jump with no return after it
+    re-anchored the map for good and starts no range.
+
+    Args:
+        device: the device pose stream (``SessionStreams.device``).
+
+    Returns:
+        ``(start, end)`` index pairs into ``device.stamps``, in stamp order.
+    """
+    out: list[tuple[int, int]] = []
     start: int | None = None
     for i, verdict in enumerate(device.verdicts):
-        if verdict == validate.JUMP and start is None:
+        if verdict == Event.JUMP and start is None:
             start = i
-        elif verdict == validate.RETURN and start is not None:
-            t0, t1 = device.stamps[start], device.stamps[i]
-            for k in range(start, i):
-                report.add(topic, float(device.stamps[k]), "inside_relocalization_jump",
-                           f"between the jump at {t0:.6f} s and the return at {t1:.6f} s")
-            keep[start:i] = False
+        elif verdict == Event.RETURN and start is not None:
+            out.append((start, i))
             start = None
+    return out
 
 
-def _drop_unanswered(stamps: np.ndarray, stream: _Stream, topic: str, span_reason: str, device_topic: str,
+def _drop_inside_jumps(device: Stream, topic: str, keep: np.ndarray, report: InputReport) -> None:
+    """Drop the device poses between each jump away and its return (they are in a wrong map frame)."""
+    for start, end in jump_stretches(device):
+        t0, t1 = device.stamps[start], device.stamps[end]
+        for k in range(start, end):
+            report.add(topic, float(device.stamps[k]), Reason.INSIDE_RELOCALIZATION_JUMP,
+                       f"between the jump at {t0:.6f} s and the return at {t1:.6f} s")
+        keep[start:end] = False
+
+
+def _drop_unanswered(stamps: np.ndarray, stream: Stream, topic: str, span_reason: Reason, device_topic: str,
                      keep: np.ndarray, breaks: np.ndarray, report: InputReport, vcfg: ValidationConfig) -> None:
     """Drop device stamps outside a robot stream's span or inside one of its gaps."""
     st = stream.stamps
@@ -444,7 +471,7 @@ def _drop_unanswered(stamps: np.ndarray, stream: _Stream, topic: str, span_reaso
                    f"outside the {topic} span [{st[0]:.6f}, {st[-1]:.6f}] s")
     keep &= ~outside
     # A stream's gap starts a new segment even when no device pose falls inside it.
-    for k in np.flatnonzero(np.array([v == validate.GAP for v in stream.verdicts], dtype=bool)):
+    for k in np.flatnonzero(np.array([v == Event.GAP for v in stream.verdicts], dtype=bool)):
         after = np.searchsorted(stamps, st[k], side="left")
         if after < len(breaks):
             breaks[after] = True
@@ -454,7 +481,7 @@ def _drop_unanswered(stamps: np.ndarray, stream: _Stream, topic: str, span_reaso
     left, right = st[hi - 1], st[hi]
     inside = (right - left > vcfg.max_gap) & (stamps != left) & (stamps != right) & ~outside
     for i in np.flatnonzero(inside & keep):
-        report.add(device_topic, float(stamps[i]), "inside_gap",
+        report.add(device_topic, float(stamps[i]), Reason.INSIDE_GAP,
                    f"{topic} silent from {left[i]:.6f} to {right[i]:.6f} s")
     keep &= ~inside
 
@@ -468,21 +495,33 @@ def _segments(keep: np.ndarray, breaks: np.ndarray, idx: np.ndarray) -> np.ndarr
     return np.cumsum(flag)
 
 
-def _map_segments(verdicts: list[str], idx: np.ndarray) -> np.ndarray:
+def _map_segments(verdicts: list[Event], idx: np.ndarray) -> np.ndarray:
     """Map segment numbers of the kept samples: a new one at each relocalization jump or return.
 
     Only these change the device's map frame; a gap or a dropped pose leaves
     it as it was. A jump whose pose was dropped still counts.
     """
-    change = np.cumsum([v in (validate.JUMP, validate.RETURN) for v in verdicts])
+    change = np.cumsum([v in (Event.JUMP, Event.RETURN) for v in verdicts])
     return np.unique(change[idx], return_inverse=True)[1].astype(int)
 
 
-def _interpolate_joints(joints: _Stream | None, at: np.ndarray, shift: float = 0.0) -> tuple[tuple[str, ...], np.ndarray]:
-    """Joint positions at the stamps ``at`` [rad, m], linear per joint, in first-reported order.
+def interpolate_joints(joints: Stream | None, at: np.ndarray, shift: float = 0.0
+                       ) -> tuple[tuple[str, ...], np.ndarray]:
+    """Joint positions at the stamps ``at``, linear per joint.
 
-    ``shift`` [s] is added to each joint state's own stamp first (the stream's
-    clock onto the stamps' clock).
+    Each joint is interpolated over the messages that name it (a joint no
+    message names is left out); a continuous joint wrapping around is
+    unwrapped first. Outside a joint's span its first or last value holds.
+
+    Args:
+        joints: the joint state stream (``SessionStreams.joints``), or None.
+        at: (N,) stamps [s] on the clock the result is wanted on.
+        shift: [s] added to each joint state's own stamp first (the stream's
+            clock onto the clock of ``at``: ``time_offset - joint_latency`` for the device clock).
+
+    Returns:
+        The joint names, in the order first reported, and their positions
+        (N, J) [rad, m]; ``()`` and (N, 0) for no stream.
     """
     if joints is None:
         return (), np.zeros((len(at), 0))
@@ -510,7 +549,7 @@ def _interpolate_joints(joints: _Stream | None, at: np.ndarray, shift: float = 0
     return names_out, out
 
 
-def _interpolate_poses(stream: _Stream, at: np.ndarray) -> np.ndarray:
+def _interpolate_poses(stream: Stream, at: np.ndarray) -> np.ndarray:
     """A pose stream (T_parent_child) interpolated on SE(3) at the stamps ``at``, (N, 4, 4)."""
     T = poses.from_tq(np.array([v.translation for v in stream.values]),
                       np.array([v.quat_xyzw for v in stream.values])).reshape(-1, 4, 4)
@@ -528,7 +567,7 @@ def _decode_floor(raw: _Raw | None, topic: str, deserialize: Deserializer, repor
         try:
             value = msgs.plane_from_msg(deserialize(data, raw.expected))
         except _DECODE_ERRORS as exc:
-            report.add(topic, log_time, "malformed", f"not a valid {raw.expected} ({type(exc).__name__})")
+            report.add(topic, log_time, Reason.MALFORMED, f"not a valid {raw.expected} ({type(exc).__name__})")
             continue
         value = validate.check_plane(value, topic, report, config.validation, log_time)
         if value is not None:

@@ -27,6 +27,7 @@ import numpy as np
 import yaml
 
 from estimator.core import poses
+from estimator.core.events import Reason
 from estimator.core.files import atomic_write_text
 from estimator.io import validate
 from estimator.io.bags import SessionWriter
@@ -131,14 +132,14 @@ def read_rows(path: Path, fmt: str, report: InputReport | None,
     stamps = rows[:, 0]
     running = np.maximum.accumulate(stamps)
     for i in np.flatnonzero(stamps[1:] < running[:-1]) + 1:
-        report.add(topic, float(stamps[i]), "out_of_order",
+        report.add(topic, float(stamps[i]), Reason.OUT_OF_ORDER,
                    f"line {lines[i]} comes after stamp {running[i - 1]:.6f}; sorted by stamp")
     order = np.argsort(stamps, kind="stable")
     rows, lines = rows[order], lines[order]
     repeat = np.zeros(len(rows), dtype=bool)
     repeat[1:] = rows[1:, 0] == rows[:-1, 0]
     for i in np.flatnonzero(repeat):
-        report.add(topic, float(rows[i, 0]), "duplicate_stamp", f"line {lines[i]} repeats a stamp; dropped")
+        report.add(topic, float(rows[i, 0]), Reason.DUPLICATE_STAMP, f"line {lines[i]} repeats a stamp; dropped")
     rows, lines = rows[~repeat], lines[~repeat]
     quats = np.empty((len(rows), 4))
     for i, row in enumerate(rows):

@@ -2,9 +2,11 @@
 
 Each ``check_*`` function takes a decoded value (``estimator.io.messages``), the
 topic it came on, an ``InputReport`` and the ``ValidationConfig``; it returns
-the clean value (normalised where the contract allows it) or ``None``, and
-records every rejection or repair in the report as (topic, stamp, reason,
-detail). Reasons are short stable names:
+the clean value (normalised where the interface reference (docs/interface.md)
+allows it) or ``None``, and records every rejection or repair in the report as
+(topic, stamp, reason, detail). Reasons are ``estimator.core.events.Reason``
+members, short stable names (``StreamOrder``'s verdicts are ``Event`` members
+under the same names):
 
 ==========================  ===============================================
 reason                      meaning (kept / dropped)
@@ -43,8 +45,7 @@ reason                      meaning (kept / dropped)
 ==========================  ===============================================
 
 Everything here runs per message in the daemon: plain Python floats and
-``math``, no numpy or scipy objects on the common path (a few microseconds a
-call).
+``math``, no numpy or scipy objects on the common path.
 """
 
 from __future__ import annotations
@@ -54,8 +55,10 @@ import math
 import numpy as np
 
 from estimator.config import ValidationConfig
-from estimator.io.messages import JointValue, PlaneValue, PoseValue
+from estimator.core import poses
+from estimator.core.events import Event, Reason
 from estimator.core.samples import InputReport
+from estimator.io.messages import JointValue, PlaneValue, PoseValue
 
 # A quaternion closer than this to unit length is normalised without a note
 # (float32 sources and text files differ from 1 by ~1e-7).
@@ -72,15 +75,6 @@ JUMP_FACTOR = 3.0
 MAX_POSITION = 1e7
 MAX_JOINT = 1e9
 
-# StreamOrder.check verdicts.
-OK = "ok"
-GAP = "gap"
-JUMP = "relocalization_jump"
-RETURN = "relocalization_return"
-DUPLICATE = "duplicate_stamp"
-OUT_OF_ORDER = "out_of_order"
-DROPPED = (DUPLICATE, OUT_OF_ORDER)
-
 
 def _all_finite(values: list[float]) -> bool:
     for v in values:
@@ -91,10 +85,10 @@ def _all_finite(values: list[float]) -> bool:
 
 def _stamp_ok(stamp: float, topic: str, report: InputReport) -> bool:
     if not math.isfinite(stamp):
-        report.add(topic, float("nan"), "nan", f"header stamp is {stamp}")
+        report.add(topic, float("nan"), Reason.NAN, f"header stamp is {stamp}")
         return False
     if stamp < 0.0:
-        report.add(topic, stamp, "bad_stamp", f"negative header stamp {stamp:.9f} s")
+        report.add(topic, stamp, Reason.BAD_STAMP, f"negative header stamp {stamp:.9f} s")
         return False
     return True
 
@@ -112,29 +106,29 @@ def check_pose(value: PoseValue, topic: str, report: InputReport, config: Valida
     t = value.translation.tolist()
     q = value.quat_xyzw.tolist()
     if len(t) != 3 or len(q) != 4:
-        report.add(topic, stamp, "nan", f"expected 3 + 4 pose values, got {len(t)} + {len(q)}")
+        report.add(topic, stamp, Reason.NAN, f"expected 3 + 4 pose values, got {len(t)} + {len(q)}")
         return None
     if not (_all_finite(t) and _all_finite(q)):
-        report.add(topic, stamp, "nan", f"position {t}, orientation xyzw {q}")
+        report.add(topic, stamp, Reason.NAN, f"position {t}, orientation xyzw {q}")
         return None
     if abs(t[0]) > MAX_POSITION or abs(t[1]) > MAX_POSITION or abs(t[2]) > MAX_POSITION:
-        report.add(topic, stamp, "out_of_range", f"position {t} [m]: beyond +-{MAX_POSITION:g} m")
+        report.add(topic, stamp, Reason.OUT_OF_RANGE, f"position {t} [m]: beyond +-{MAX_POSITION:g} m")
         return None
     norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     if norm < 1e-9:
-        report.add(topic, stamp, "zero_quaternion", "orientation is (0, 0, 0, 0)")
+        report.add(topic, stamp, Reason.ZERO_QUATERNION, "orientation is (0, 0, 0, 0)")
         return None
     off = abs(norm - 1.0)
     if off > config.quaternion_tolerance:
-        report.add(topic, stamp, "quaternion_not_unit",
+        report.add(topic, stamp, Reason.QUATERNION_NOT_UNIT,
                    f"|q| = {norm:.6f}, expected 1 +- {config.quaternion_tolerance}")
         return None
     if not value.frame_id:
-        report.add(topic, stamp, "empty_frame_id", "header.frame_id is empty")
+        report.add(topic, stamp, Reason.EMPTY_FRAME_ID, "header.frame_id is empty")
     if off <= 1e-15:
         return value
     if off > UNIT_QUIET:
-        report.add(topic, stamp, "quaternion_normalised", f"|q| = {norm:.6f}, normalised")
+        report.add(topic, stamp, Reason.QUATERNION_NORMALISED, f"|q| = {norm:.6f}, normalised")
     quat = np.array([q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm])
     return PoseValue(stamp, value.frame_id, value.translation, quat, value.child_frame_id)
 
@@ -161,11 +155,11 @@ def check_joints(
     names = value.names
     positions = value.positions.tolist()
     if len(names) != len(positions):
-        report.add(topic, stamp, "joint_length_mismatch",
+        report.add(topic, stamp, Reason.JOINT_LENGTH_MISMATCH,
                    f"{len(names)} names but {len(positions)} positions")
         return None
     if not names:
-        report.add(topic, stamp, "empty_joint_state", "no joints in the message")
+        report.add(topic, stamp, Reason.EMPTY_JOINT_STATE, "no joints in the message")
         return None
     bad_nan: list[str] = []
     bad_range: list[str] = []
@@ -187,13 +181,13 @@ def check_joints(
         else:
             keep.append(i)
     if duplicate:
-        report.add(topic, stamp, "duplicate_joint", "named twice: " + ", ".join(duplicate))
+        report.add(topic, stamp, Reason.DUPLICATE_JOINT, "named twice: " + ", ".join(duplicate))
     if unknown:
-        report.add(topic, stamp, "unknown_joint", "not in the robot model: " + ", ".join(unknown))
+        report.add(topic, stamp, Reason.UNKNOWN_JOINT, "not in the robot model: " + ", ".join(unknown))
     if bad_nan:
-        report.add(topic, stamp, "nan", "position not finite: " + ", ".join(bad_nan))
+        report.add(topic, stamp, Reason.NAN, "position not finite: " + ", ".join(bad_nan))
     if bad_range:
-        report.add(topic, stamp, "out_of_range", f"position beyond +-{MAX_JOINT:g}: " + ", ".join(bad_range))
+        report.add(topic, stamp, Reason.OUT_OF_RANGE, f"position beyond +-{MAX_JOINT:g}: " + ", ".join(bad_range))
     if not keep:
         return None
     if len(keep) == len(names):
@@ -211,52 +205,26 @@ def check_plane(
     """
     coef = value.coef.tolist()
     if len(coef) != 4 or not _all_finite(coef):
-        report.add(topic, stamp, "nan", f"plane coefficients {coef}")
+        report.add(topic, stamp, Reason.NAN, f"plane coefficients {coef}")
         return None
     norm = math.sqrt(coef[0] * coef[0] + coef[1] * coef[1] + coef[2] * coef[2])
     if norm < 1e-9:
-        report.add(topic, stamp, "zero_normal", f"plane normal ({coef[0]}, {coef[1]}, {coef[2]}) has no direction")
+        report.add(topic, stamp, Reason.ZERO_NORMAL, f"plane normal ({coef[0]}, {coef[1]}, {coef[2]}) has no direction")
         return None
     if not math.isfinite(norm) or abs(coef[3]) > MAX_POSITION * norm:
-        report.add(topic, stamp, "out_of_range", f"plane coefficients {coef}: offset beyond +-{MAX_POSITION:g} m")
+        report.add(topic, stamp, Reason.OUT_OF_RANGE, f"plane coefficients {coef}: offset beyond +-{MAX_POSITION:g} m")
         return None
     if abs(norm - 1.0) <= 1e-15:
         return value
     return PlaneValue(np.array([c / norm for c in coef]))
 
 
-def _quat_angle(q1: tuple[float, ...], q2: tuple[float, ...]) -> float:
-    """Rotation angle [rad] between two unit quaternions (either order, xyzw)."""
-    dot = abs(q1[0] * q2[0] + q1[1] * q2[1] + q1[2] * q2[2] + q1[3] * q2[3])
-    return 2.0 * math.acos(min(1.0, dot))
-
-
-def _matrix(t: tuple[float, ...], q: tuple[float, ...]) -> np.ndarray:
-    """A (4, 4) transform from a translation and a unit quaternion xyzw (no scipy)."""
-    x, y, z, w = q
-    out = np.eye(4)
-    out[:3, :3] = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ]
-    out[:3, 3] = t
-    return out
-
-
-def _inverse(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
-
-
 class StreamOrder:
     """Stamp order, gaps and (for the device pose) relocalization jumps on one stream.
 
     Feed every message of a stream, in arrival order, to ``check``; drop it
-    when the verdict is in ``DROPPED``. Events go to the report under the
-    stream's topic.
+    when the verdict is in ``estimator.core.events.DROPPED``. Events go to the
+    report under the stream's topic.
 
     Jumps: a SLAM relocalization shifts the device's map frame, so the pose
     leaps by an offset ``M`` (map_T_device becomes ``M * map_T_device``) and,
@@ -317,8 +285,8 @@ class StreamOrder:
         self._slack_t = 0.0
         self._slack_r = 0.0
 
-    def check(self, stamp: float, translation: object = None, quat_xyzw: object = None) -> str:
-        """The verdict on the next message: OK, GAP, JUMP, RETURN (kept), DUPLICATE, OUT_OF_ORDER (drop).
+    def check(self, stamp: float, translation: object = None, quat_xyzw: object = None) -> Event:
+        """The verdict on the next message (an ``Event``): OK, GAP, JUMP, RETURN (kept) or DUPLICATE, OUT_OF_ORDER (drop).
 
         Args:
             stamp: the message's header stamp [s].
@@ -328,18 +296,18 @@ class StreamOrder:
         last = self.last_stamp
         if last is not None:
             if stamp == last:
-                self.report.add(self.topic, stamp, DUPLICATE, f"stamp {stamp:.9f} s repeated")
-                return DUPLICATE
+                self.report.add(self.topic, stamp, Reason.DUPLICATE_STAMP, f"stamp {stamp:.9f} s repeated")
+                return Event.DUPLICATE
             if stamp < last:
-                self.report.add(self.topic, stamp, OUT_OF_ORDER,
+                self.report.add(self.topic, stamp, Reason.OUT_OF_ORDER,
                                 f"stamp {stamp:.9f} s is {last - stamp:.6f} s before the previous one")
-                return OUT_OF_ORDER
-        verdict = OK
+                return Event.OUT_OF_ORDER
+        verdict = Event.OK
         dt = 0.0 if last is None else stamp - last
         if last is not None and dt > self.max_gap:
             # Reported where the silence began, like a fault one points at on a plot.
-            self.report.add(self.topic, last, GAP, f"{dt:.3f} s without messages, until {stamp:.6f} s")
-            verdict = GAP
+            self.report.add(self.topic, last, Reason.GAP, f"{dt:.3f} s without messages, until {stamp:.6f} s")
+            verdict = Event.GAP
         self.last_stamp = stamp
         if not self.jumps:
             return verdict
@@ -347,7 +315,7 @@ class StreamOrder:
         q = tuple(quat_xyzw)  # type: ignore[arg-type]
         if self._t:
             dist = math.dist(t, self._t)
-            angle = _quat_angle(q, self._q)
+            angle = poses.quat_angle_between(q, self._q)
             # A jump is fast and a discontinuity: far beyond the last normal step too
             # (a device whipped around fast, but smoothly, is not relocalising).
             fast = (dist > self.speed * dt and dist > MIN_JUMP_TRANSLATION
@@ -365,11 +333,11 @@ class StreamOrder:
         return verdict
 
     def _jump(self, stamp: float, dt: float, t: tuple[float, ...], q: tuple[float, ...],
-              dist: float, angle: float) -> str:
+              dist: float, angle: float) -> Event:
         """Classify a fast step as a jump away or a return (rare: numpy is fine here)."""
-        before = _matrix(self._t, self._q)
-        after = _matrix(t, q)
-        step = after @ _inverse(before)  # left offset of this step, map axes
+        before = poses.matrix_from_tq(self._t, self._q)
+        after = poses.matrix_from_tq(t, q)
+        step = after @ poses.inverse(before)  # left offset of this step, map axes
         # What the device itself moved in this step, guessed from its last normal step.
         slack_t = self._slack_t + self._v * dt
         slack_r = self._slack_r + self._w * dt
@@ -389,20 +357,20 @@ class StreamOrder:
             tol_dist = min(3.0 * (slack_t + slack_r * lever), 0.5 * offset_moved) + MIN_JUMP_TRANSLATION
             if res_angle <= tol_angle and moved <= tol_dist:
                 since = self.away_since
-                self.report.add(self.topic, stamp, RETURN,
+                self.report.add(self.topic, stamp, Reason.RELOCALIZATION_RETURN,
                                 f"back to {moved:.3f} m / {res_angle:.4f} rad of the map before the jump at "
                                 f"{since:.6f} s ({stamp - since:.3f} s away)")
                 self._end_away()
-                return RETURN
+                return Event.RETURN
             self._offset = step @ self._offset
             self._slack_t, self._slack_r = slack_t, slack_r
-            self.report.add(self.topic, stamp, JUMP,
+            self.report.add(self.topic, stamp, Reason.RELOCALIZATION_JUMP,
                             f"{dist:.3f} m / {angle:.4f} rad in {dt:.4f} s (while away since {self.away_since:.6f} s)")
-            return JUMP
+            return Event.JUMP
         self.away = True
         self.away_since = stamp
         self._offset = step
         self._anchor = np.asarray(self._t)
         self._slack_t, self._slack_r = slack_t, slack_r
-        self.report.add(self.topic, stamp, JUMP, f"{dist:.3f} m / {angle:.4f} rad in {dt:.4f} s")
-        return JUMP
+        self.report.add(self.topic, stamp, Reason.RELOCALIZATION_JUMP, f"{dist:.3f} m / {angle:.4f} rad in {dt:.4f} s")
+        return Event.JUMP

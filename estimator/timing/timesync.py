@@ -68,7 +68,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from estimator.io import validate
+from estimator.core.events import Event
 from estimator.config import Config, TimeConfig
 
 if TYPE_CHECKING:
@@ -890,13 +890,13 @@ def refine_timing(device_stamps: np.ndarray, device_quat_xyzw: np.ndarray,
 
 
 def _device_track(streams: SessionStreams, max_gap: float) -> RotationTrack:
-    from estimator.core.samples import InputReport
-    from estimator.io.session import _drop_inside_jumps
+    from estimator.io.session import jump_stretches
 
     dev = streams.device
     keep = np.ones(len(dev.stamps), dtype=bool)
-    _drop_inside_jumps(dev, "device", keep, InputReport())
-    breaks = np.array([v != validate.OK for v in dev.verdicts], dtype=bool)
+    for start, end in jump_stretches(dev):
+        keep[start:end] = False  # in a wrong map frame
+    breaks = np.array([v != Event.OK for v in dev.verdicts], dtype=bool)
     # A dropped stretch (inside a jump) is a break for the sample after it.
     dropped_before = np.zeros(len(keep), dtype=bool)
     dropped_before[1:] = ~keep[:-1]
@@ -908,13 +908,13 @@ def _device_track(streams: SessionStreams, max_gap: float) -> RotationTrack:
 
 def _pose_track(stream: Any, max_gap: float) -> RotationTrack:
     quat = np.array([v.quat_xyzw for v in stream.values])
-    breaks = np.array([v == validate.GAP for v in stream.verdicts], dtype=bool)
+    breaks = np.array([v == Event.GAP for v in stream.verdicts], dtype=bool)
     return RotationTrack(stream.stamps, quat, breaks, max_gap)
 
 
 def _joint_track(stream: Any, robot: RobotModel, max_gap: float) -> RotationTrack:
     """footprint_R_mount(q) at the joint stamps (thinned to 5 ms)."""
-    from estimator.io.session import _interpolate_joints
+    from estimator.io.session import interpolate_joints
 
     st = stream.stamps
     keep = np.ones(len(st), dtype=bool)
@@ -926,9 +926,9 @@ def _joint_track(stream: Any, robot: RobotModel, max_gap: float) -> RotationTrac
             else:
                 keep[k] = False
     at = st[keep]
-    names, q = _interpolate_joints(stream, at)
+    names, q = interpolate_joints(stream, at)
     F = robot.footprint_T_mount_batch(names, q)
-    breaks = np.array([v == validate.GAP for v in stream.verdicts], dtype=bool)[keep]
+    breaks = np.array([v == Event.GAP for v in stream.verdicts], dtype=bool)[keep]
     return RotationTrack(at, Rotation.from_matrix(F[:, :3, :3]).as_quat(), breaks, max_gap)
 
 
