@@ -24,20 +24,9 @@ from estimator.config import Config, TimeConfig
 from estimator.errors import SessionError
 from estimator.io.session import read_session, read_streams
 from estimator.sim.simulate import load_truth
-from estimator.timing.timesync import (
-    Timing,
-    apply_calibration_timing,
-    estimate_time_offset,
-    estimate_timing,
-    refine_time_offset,
-    refine_timing,
-    qangle,
-    qconj,
-    qexp,
-    qlog,
-    qmul,
-    timing_from_calibration,
-)
+from estimator.core.poses import quat_angle, quat_conj, quat_exp, quat_log, quat_mul
+from estimator.timing.offline import Timing, apply_calibration_timing, estimate_timing, timing_from_calibration
+from estimator.timing.search import estimate_time_offset, refine_time_offset, refine_timing
 from estimator.io.trajectories import import_trajectories
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
@@ -69,13 +58,13 @@ def _smooth_rotations(t: np.ndarray, seed: int) -> np.ndarray:
 def test_quaternion_helpers_match_scipy():
     a = Rotation.random(200, random_state=1)
     b = Rotation.random(200, random_state=2)
-    np.testing.assert_allclose(Rotation.from_quat(qmul(a.as_quat(), b.as_quat())).as_matrix(),
+    np.testing.assert_allclose(Rotation.from_quat(quat_mul(a.as_quat(), b.as_quat())).as_matrix(),
                                (a * b).as_matrix(), atol=1e-12)
-    np.testing.assert_allclose(Rotation.from_quat(qconj(a.as_quat())).as_matrix(), a.inv().as_matrix(), atol=1e-12)
-    np.testing.assert_allclose(qlog(a.as_quat()), a.as_rotvec(), atol=1e-12)
-    np.testing.assert_allclose(Rotation.from_quat(qexp(a.as_rotvec())).as_matrix(), a.as_matrix(), atol=1e-12)
-    np.testing.assert_allclose(qangle(a.as_quat()), a.magnitude(), atol=1e-12)
-    np.testing.assert_allclose(qlog(qexp(np.array([[1e-13, 0.0, -2e-13]]))), [[1e-13, 0.0, -2e-13]], atol=1e-20)
+    np.testing.assert_allclose(Rotation.from_quat(quat_conj(a.as_quat())).as_matrix(), a.inv().as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(quat_log(a.as_quat()), a.as_rotvec(), atol=1e-12)
+    np.testing.assert_allclose(Rotation.from_quat(quat_exp(a.as_rotvec())).as_matrix(), a.as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(quat_angle(a.as_quat()), a.magnitude(), atol=1e-12)
+    np.testing.assert_allclose(quat_log(quat_exp(np.array([[1e-13, 0.0, -2e-13]]))), [[1e-13, 0.0, -2e-13]], atol=1e-20)
 
 
 @pytest.mark.parametrize("offset", [7000.0, -4458.26, 0.731])

@@ -40,7 +40,7 @@ from factors.world import world_error, world_factor
 
 if TYPE_CHECKING:
     from estimator.core.kinematics import RobotModel
-    from estimator.timing.timesync import Timing
+    from estimator.timing.offline import Timing
 
 log = logging.getLogger(__name__)
 
@@ -726,7 +726,7 @@ def calibrate_session(path: str | Path, config: Config, robot: RobotModel | None
         CalibrationError: too few informative motions.
     """
     from estimator.io.session import align, read_streams
-    from estimator.timing.timesync import estimate_timing
+    from estimator.timing.offline import estimate_timing
 
     start = time.perf_counter()
     streams = read_streams(path, config, robot)

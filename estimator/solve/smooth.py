@@ -342,7 +342,7 @@ def read_timed_session(path: str | Path, config: Config, robot: RobotModel,
     import dataclasses
 
     from estimator.io.session import align, read_streams
-    from estimator.timing.timesync import estimate_timing, timing_from_calibration
+    from estimator.timing.offline import estimate_timing, timing_from_calibration
 
     if calibration is not None and "time_offset" in calibration.extra:
         known = timing_from_calibration(calibration)

@@ -12,17 +12,18 @@ from pathlib import Path
 import numpy as np
 
 from estimator.config import TimeConfig
+from estimator.core.events import Reason
 from estimator.core.samples import InputReport
 from estimator.errors import InputError
 from estimator.io.trajectories import FORMATS, import_trajectories, read_rows
-from estimator.timing.timesync import OffsetEstimate, estimate_time_offset
+from estimator.timing.search import OffsetEstimate, estimate_time_offset
 
 
 def estimate_import_offset(mount: str | Path, device: str | Path, fmt: str, max_offset: float = 7200.0) -> OffsetEstimate:
     """The clock offset (device minus mount clock) between two trajectory files, from their rotations.
 
     Returns:
-        ``timing.timesync.OffsetEstimate`` (``accepted`` false when the motion cannot tell).
+        ``timing.search.OffsetEstimate`` (``accepted`` false when the motion cannot tell).
     """
     m_stamps, _, m_q = read_rows(Path(mount), fmt, None, None, "mount")
     d_stamps, _, d_q = read_rows(Path(device), fmt, None, None, "device")
@@ -71,7 +72,7 @@ def main(args: argparse.Namespace) -> int:
     print(f"wrote {session} and {args.out / 'config.yaml'}")
     for path in (args.mount, args.device):
         fixed = {reason: report.count(reason, str(path))
-                 for reason in ("out_of_order", "duplicate_stamp", "quaternion_normalised")}
+                 for reason in (Reason.OUT_OF_ORDER, Reason.DUPLICATE_STAMP, Reason.QUATERNION_NORMALISED)}
         notes = ", ".join(f"{n} {reason.replace('_', ' ')}" for reason, n in fixed.items() if n)
         print(f"  {path}: {notes or 'nothing to fix'}")
     return 0

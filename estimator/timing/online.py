@@ -1,6 +1,6 @@
 """Clock offset and joint latency in the daemon: slowly varying estimates.
 
-Offline, ``estimator.timing.timesync`` finds both once per session (calib.yaml's
+Offline, ``estimator.timing.offline`` finds both once per session (calib.yaml's
 ``time_offset`` and ``joint_latency``). A robot's clock drifts against the
 device's (crystals differ by tens of ppm; NTP slews and steps), and a joint
 state's latency changes with load; so the online estimator keeps both as a
@@ -9,7 +9,7 @@ Kalman filter over ``x = [time_offset, clock skew, joint_latency]``:
 - prior: calib.yaml's values and stds. A value not measured from the motion
   (or no calib.yaml: the config's ``time.offset`` / ``time.joint_latency``)
   is a guess: the offset is taken as synchronised to ``time.max_std`` but
-  searched for first, without a guess (``timesync.estimate_time_offset``,
+  searched for first, without a guess (``search.estimate_time_offset``,
   +-``time.max_offset``) on the first window that turns; the latency gets a
   std of ``time.max_joint_latency / 3``. When only the joints turn, only
   ``offset - latency`` is seen: it goes to the latency unless that would
@@ -18,7 +18,7 @@ Kalman filter over ``x = [time_offset, clock skew, joint_latency]``:
   200 ppm, itself a slow walk) and both wander by ``time.offset_walk`` /
   ``time.latency_walk`` [s/sqrt(s)] of device time;
 - measurements: every ``time.online_interval`` seconds of device time (on the
-  solver thread, never on the answer path), ``timesync.refine_timing``
+  solver thread, never on the answer path), ``search.refine_timing``
   refines the stream shifts over the last ``time.online_window`` seconds of
   rotations, starting from the current estimate: the device's map_R_device
   (device clock), the odometry's odom_R_footprint and the joints'
@@ -54,10 +54,11 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from estimator.timing import timesync
 from estimator.config import TimeConfig
-from estimator.errors import ConfigError
 from estimator.core.kinematics import RobotModel
+from estimator.core.poses import max_angle_from_first
+from estimator.errors import ConfigError
+from estimator.timing import search
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +67,7 @@ STEP_RUN = 3  # gated measurements in a row that agree: a step
 SKEW_STD = 2e-4  # s/s: the prior std of the clock skew (crystals: tens of ppm)
 SKEW_WALK = 1e-7  # s/s per sqrt(s): how fast the skew itself may change
 MIN_ROTATION = 0.1  # rad: a stream turns less than this over the window: it tells nothing
-REFINE_ITERATIONS = 4  # Gauss-Newton steps from the current estimate (it starts within a ms or so)
+REFINE_ITERATIONS = 4  # Gauss-Newton steps from the current estimate (it starts near the answer)
 MAX_DEVICE_SAMPLES = 300  # device poses per refinement (10 Hz over the 30 s window)
 MIN_STD = 1e-4  # s: a refined std is never taken for better than this (correlated tracker errors)
 
@@ -270,7 +271,7 @@ class OnlineTiming:
         keep = d_st >= now - self.window
         d_st = d_st[keep]
         d_q = Rotation.from_matrix(np.array([R for (_, R), k in zip(device, keep) if k])).as_quat()
-        if len(d_st) < 20 or _turned(d_q) < MIN_ROTATION:
+        if len(d_st) < 20 or max_angle_from_first(d_q) < MIN_ROTATION:
             self.no_motion += 1
             return None
         if len(d_st) > MAX_DEVICE_SAMPLES:  # thinned evenly: the cost stays bounded at any pose rate
@@ -281,8 +282,8 @@ class OnlineTiming:
         tracks, shifts, which = [], [], []
         o_track = self._odom_track(odom, now - s_odom)
         j_track = self._joint_track(joints, now - s_joint)
-        o_turns = o_track is not None and _turned(o_track[1]) >= MIN_ROTATION
-        j_turns = j_track is not None and _turned(j_track[1]) >= MIN_ROTATION
+        o_turns = o_track is not None and max_angle_from_first(o_track[1]) >= MIN_ROTATION
+        j_turns = j_track is not None and max_angle_from_first(j_track[1]) >= MIN_ROTATION
         if o_track is not None:
             tracks.append(o_track)
             shifts.append(s_odom)
@@ -298,16 +299,16 @@ class OnlineTiming:
             return self._coarse(d_st, d_q, o_track if o_turns else j_track, "odom" if o_turns else "joints")
         try:
             if o_turns and j_turns:
-                est, cov, median = timesync.refine_timing(d_st, d_q, tracks, shifts, separate=True,
-                                                          iterations=REFINE_ITERATIONS)
+                est, cov, median = search.refine_timing(d_st, d_q, tracks, shifts, separate=True,
+                                                        iterations=REFINE_ITERATIONS)
                 z, H, what = np.asarray(est, dtype=float), np.stack([_row("odom", mid), _row("joints", mid)]), "both"
             else:
                 # One stream turns: the other, (nearly) still, is left out; its constant rotation
                 # cancels in the relative rotations or joins X's (fitted per block).
                 what = "odom" if o_turns else "joints"
                 k = which.index(what)
-                est, cov, median = timesync.refine_timing(d_st, d_q, [tracks[k]], [shifts[k]],
-                                                          iterations=REFINE_ITERATIONS)
+                est, cov, median = search.refine_timing(d_st, d_q, [tracks[k]], [shifts[k]],
+                                                        iterations=REFINE_ITERATIONS)
                 z = np.asarray(est, dtype=float)
                 H = _row(what, mid)[None]
         except (ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
@@ -329,7 +330,7 @@ class OnlineTiming:
         assert track is not None
         shift = self.shifts.odom if what == "odom" else self.shifts.joints
         cfg = dataclasses.replace(self.config, offset=shift)
-        est = timesync.estimate_time_offset(d_st, d_q, track[0], track[1], cfg)
+        est = search.estimate_time_offset(d_st, d_q, track[0], track[1], cfg)
         self.searches += 1
         if not est.accepted or est.std is None:
             log.info("online timing: no offset found in the window (%s)", est.reason)
@@ -530,14 +531,6 @@ def _row(what: str, dt: float) -> np.ndarray:
 def _var(std: float | None, default: float) -> float:
     s = default if std is None or not math.isfinite(std) or std <= 0 else float(std)
     return max(s, MIN_STD) ** 2
-
-
-def _turned(q: np.ndarray) -> float:
-    """How far [rad] a quaternion track turns from its first orientation, at most."""
-    q = np.asarray(q, dtype=float)
-    if len(q) < 2:
-        return 0.0
-    return float(np.max(timesync.qangle(timesync.qmul(timesync.qconj(q[:1]), q))))
 
 
 __all__ = ["OnlineTiming", "Shifts", "Measurement"]

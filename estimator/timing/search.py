@@ -1,83 +1,54 @@
-"""Clock offset and joint-state latency, estimated from motion.
+"""The clock-offset search on arrays: rotation-speed correlation, then a refinement on motion pairs.
 
-Signs (one convention everywhere in slamcal):
+Everything here takes stamps and quaternions (or ``timing.tracks``), no
+files or sessions: ``estimate_time_offset`` (a coarse search without a
+guess, then the refinement), ``refine_time_offset`` and ``refine_timing``
+(the refinement alone, from a starting value: what the daemon runs on its
+buffers, ``timing.online``), and ``search_offset`` on tracks, from which
+``timing.offline`` builds a session's timing.
 
-- ``time_offset`` [s] = device clock minus robot clock (calib.yaml, CONTRACT.md):
-  a robot stamp ``u`` (joints, odometry, /mount/pose) is device time
-  ``u + time_offset``. The simulator's ``SimOptions.clock_offset`` (and
-  ``slamcal simulate --clock-offset``) is robot minus device:
-  ``time_offset = -clock_offset``.
-- ``joint_latency`` [s]: a joint state stamped ``u`` reports the joints of
-  robot time ``u - joint_latency`` (the simulator's ``lag``, same sign).
-- Internally a robot stream's *shift* is what is added to its stamps to put
-  them on the device clock: ``time_offset`` for odometry and /mount/pose,
-  ``time_offset - joint_latency`` for joint states
-  (``estimator.io.session.align`` applies exactly these).
+A robot stream's *shift* [s] is what is added to its stamps to put them on
+the device clock: ``time_offset`` (device clock minus robot clock) for
+odometry and /mount/pose, ``time_offset - joint_latency`` for joint states
+(the signs are ``timing.offline``'s).
 
-Method (offline: ``estimate_timing``; on buffers, for the daemon:
-``estimate_time_offset``, ``refine_time_offset``, ``refine_timing``):
+Method:
 
-1. Coarse, no guess: the angular speed |omega(t)| of the device and of the
-   mount is the same whatever X is (frame-invariant). Both are sampled on
-   uniform grids of their own clocks (50 Hz) and cross-correlated by FFT,
-   normalised over each lag's overlap (masked), over +-``time.max_offset``.
-   Peaks are ranked by that correlation weighted by how much of both
-   signals the overlap holds (a repetitive motion matches itself one period
-   off over part of the session only); the best few, refined by a parabola,
-   are candidates, with the configured offset itself.
-2. Fine: for short motion pairs (device samples 0.2, 0.5 and 1 s apart) the
+1. Coarse, no guess: the angular speed |omega(t)| [rad/s] of the device and
+   of the mount is the same whatever X is (frame-invariant). Both are
+   sampled on uniform grids of their own clocks (``COARSE_STEP``) and
+   cross-correlated by FFT, normalised over each lag's overlap (masked),
+   over +-``time.max_offset``. Peaks are ranked by that correlation weighted
+   by how much of both signals the overlap holds (a repetitive motion
+   matches itself one period off over part of the session only); the best
+   few, refined by a parabola, are candidates, with the configured offset
+   itself.
+2. Fine: for short motion pairs (device samples ``PAIR_SPANS`` apart) the
    rotation part of the hand-eye residual, ``Log(dR_dev^-1 R_X^-1 dR_mount
-   R_X)``, is minimised over R_X (one per 20 s: trackers' orientations
-   wander by a degree or so, straps slip) and the shift(s) by robust (Huber)
-   Gauss-Newton, the robot side interpolated at the shifted stamps. Short
-   pairs keep tracker drift out. Of the candidates, the one with the lowest
-   Huber cost over all device pairs (pairs the robot cannot answer cost the
-   threshold) wins. Its std is a sandwich over one-second blocks of
-   residuals (pairs that share samples, slow tracker errors).
-3. Joints vs odometry: with a URDF the mount turns by odometry and joints;
-   when both turn, their shifts are separate parameters (clock offset and
-   joint latency both observed). With the base still (or no /odom) only the
-   joint stream's shift (offset - latency) is seen: it is split by the bag's
-   own hint (the median of log time minus header stamp per topic: a
-   recorder's clock against each sender's, good to the transport delay), and
-   a joint shift more than ``time.max_joint_latency`` from that is taken for
-   a clock offset. Two plain trajectories have one shift: the offset.
-4. Weak evidence: a correlation below ``time.min_correlation``, too little
+   R_X)`` [rad], is minimised over R_X = mount_R_device (one per
+   ``ROTATION_BLOCK`` seconds: a tracker's orientation wanders slowly, a
+   strap slips) and the shift(s) by robust (Huber) Gauss-Newton, the robot
+   side interpolated at the shifted stamps. Short pairs keep tracker drift
+   out. Of the candidates, the one with the lowest Huber cost over all
+   device pairs (pairs the robot cannot answer cost the threshold) wins. Its
+   std is a sandwich over ``BLOCK``-second blocks of residuals (pairs that
+   share samples, slow tracker errors).
+3. Weak evidence: a correlation below ``time.min_correlation``, too little
    rotation, or a refined std above ``time.max_std`` keeps the configured
-   value (default 0: synchronised) and says why (calib.yaml ``time_sync.reason``).
-
-calib.yaml (``Timing.as_extra``): ``time_offset``, ``time_offset_std``,
-``joint_latency``, ``joint_latency_std`` (std null: not measured from the
-motion), and ``time_sync``: where each value came from (``motion``,
-``log_times``, ``config``), the coarse correlation and candidates, the median
-rotation residual of the fine pairs [rad], and their R_X alone
-(``short_pair_rotation_xyzw``, a diagnostic).
-
-Apart from ``apply_calibration_timing``, nothing here reads files:
-``estimate_timing`` takes ``estimator.io.session.SessionStreams``.
+   offset and says why (``OffsetEstimate.reason``).
 """
 
 from __future__ import annotations
 
-import logging
 import math
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from estimator.core.events import Event
-from estimator.config import Config, TimeConfig
-
-if TYPE_CHECKING:
-    from estimator.core.calibration import Calibration
-    from estimator.core.kinematics import RobotModel
-    from estimator.core.samples import Samples
-    from estimator.io.session import SessionStreams
-
-log = logging.getLogger(__name__)
+from estimator.config import TimeConfig
+from estimator.core.poses import quat_angle, quat_conj, quat_exp, quat_log, quat_mul
+from estimator.timing.tracks import RobotSide, RotationTrack, track_from_quats
 
 COARSE_STEP = 0.02  # s, grid of the rotation-speed signals
 COARSE_HALF_WINDOW = 0.05  # s: speed = angle over +-this
@@ -91,56 +62,6 @@ ROTATION_BLOCK = 20.0  # s: R_X may differ between such stretches (a tracker's s
 MAX_CANDIDATES = 5
 SHIFT_PRIOR_SIGMA = 30.0  # s: a very weak pull to the start that keeps unseen shifts defined
 MIN_OVERLAP = 5.0  # s: lags with less common time are not considered
-
-
-# --------------------------------------------------------------------------- quaternions (xyzw)
-# Batched Hamilton products in numpy: scipy's Rotation products cost ~1 ms per
-# batch here, and the fine search makes thousands of them.
-
-
-def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a * b of quaternions (..., 4) xyzw (broadcasting)."""
-    ax, ay, az, aw = np.moveaxis(np.asarray(a), -1, 0)
-    bx, by, bz, bw = np.moveaxis(np.asarray(b), -1, 0)
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
-
-
-def qconj(q: np.ndarray) -> np.ndarray:
-    """The inverse of unit quaternions (..., 4) xyzw."""
-    return np.asarray(q) * np.array([-1.0, -1.0, -1.0, 1.0])
-
-
-def qlog(q: np.ndarray) -> np.ndarray:
-    """Rotation vectors (..., 3) [rad] of unit quaternions (..., 4) xyzw (angle <= pi)."""
-    q = np.asarray(q)
-    q = np.where(q[..., 3:4] < 0, -q, q)
-    v = q[..., :3]
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    w = q[..., 3:4]
-    angle = 2.0 * np.arctan2(n, w)
-    scale = np.where(n > 1e-12, angle / np.maximum(n, 1e-300), 2.0 / np.maximum(w, 1e-300))
-    return v * scale
-
-
-def qexp(rotvec: np.ndarray) -> np.ndarray:
-    """Unit quaternions (..., 4) xyzw of rotation vectors (..., 3) [rad]."""
-    rotvec = np.asarray(rotvec, dtype=float)
-    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
-    half = 0.5 * angle
-    k = np.where(angle > 1e-12, np.sin(half) / np.maximum(angle, 1e-300), 0.5)
-    return np.concatenate([rotvec * k, np.cos(half)], axis=-1)
-
-
-def qangle(q: np.ndarray) -> np.ndarray:
-    """Rotation angles [rad] of unit quaternions (..., 4) xyzw."""
-    q = np.asarray(q)
-    return 2.0 * np.arctan2(np.linalg.norm(q[..., :3], axis=-1), np.abs(q[..., 3]))
-
-
-# --------------------------------------------------------------------------- results
 
 
 @dataclass(frozen=True)
@@ -166,212 +87,6 @@ class OffsetEstimate:
     candidates: tuple[tuple[float, float], ...] = ()
 
 
-@dataclass(frozen=True)
-class Timing:
-    """How the robot streams are put on the device clock, and where each value came from.
-
-    Attributes:
-        time_offset: device clock minus robot clock [s].
-        time_offset_std: 1 sigma [s]; None when not estimated.
-        joint_latency: joint states lag the joints [s].
-        joint_latency_std: 1 sigma [s]; None when not estimated.
-        time_offset_source: ``motion`` (estimated from the motion), ``log_times``
-            (the bag's receive times; the motion could not tell), ``config``
-            (kept: the configured value).
-        joint_latency_source: ``motion``, ``config``, or ``none`` (no joint stream).
-        details: diagnostics written under ``time_sync`` in calib.yaml.
-    """
-
-    time_offset: float = 0.0
-    time_offset_std: float | None = None
-    joint_latency: float = 0.0
-    joint_latency_std: float | None = None
-    time_offset_source: str = "config"
-    joint_latency_source: str = "config"
-    details: dict[str, Any] = field(default_factory=dict)
-
-    def as_extra(self) -> dict[str, Any]:
-        """The calib.yaml keys (``Calibration.extra``)."""
-        out: dict[str, Any] = {"time_offset": float(self.time_offset), "time_offset_std": _opt(self.time_offset_std)}
-        if self.joint_latency_source != "none":
-            out["joint_latency"] = float(self.joint_latency)
-            out["joint_latency_std"] = _opt(self.joint_latency_std)
-        out["time_sync"] = {"time_offset_source": self.time_offset_source,
-                            "joint_latency_source": self.joint_latency_source, **self.details}
-        return out
-
-    def summary(self) -> str:
-        """One line for the CLI."""
-        def pm(std: float | None) -> str:
-            return f" +- {std * 1e3:.2g} ms" if std is not None else ""
-
-        line = (f"time offset (device - robot clock): {self.time_offset:+.4f} s{pm(self.time_offset_std)}"
-                f" ({self.time_offset_source})")
-        if self.joint_latency_source != "none":
-            line += f"; joint latency: {self.joint_latency:+.4f} s{pm(self.joint_latency_std)} ({self.joint_latency_source})"
-        corr = self.details.get("correlation")
-        if corr is not None:
-            line += f"; rotation-speed correlation {corr:.2f}"
-        return line
-
-
-def _opt(v: float | None) -> float | None:
-    return None if v is None else float(v)
-
-
-def timing_from_calibration(calibration: Calibration | dict[str, Any]) -> Timing:
-    """The timing a calib.yaml holds (``time_offset``, ``joint_latency``; 0 when absent)."""
-    extra = getattr(calibration, "extra", calibration) or {}
-    sync = extra.get("time_sync") or {}
-    return Timing(
-        time_offset=float(extra.get("time_offset") or 0.0),
-        time_offset_std=extra.get("time_offset_std"),
-        joint_latency=float(extra.get("joint_latency") or 0.0),
-        joint_latency_std=extra.get("joint_latency_std"),
-        time_offset_source=str(sync.get("time_offset_source", "config")),
-        joint_latency_source=str(sync.get("joint_latency_source", "config")),
-    )
-
-
-def apply_calibration_timing(session: str | Path | SessionStreams, config: Config,
-                             calibration: Calibration | dict[str, Any], robot: RobotModel | None = None) -> Samples:
-    """Samples of a session aligned with the clock offset and joint latency of a calibration.
-
-    Args:
-        session: a session path (bag) or ``estimator.io.session.SessionStreams``.
-        config: the slamcal config.
-        calibration: an ``estimator.io.calibfile.Calibration`` (or its ``extra`` dict).
-        robot: the kinematics (built from the config when None).
-
-    Returns:
-        ``estimator.core.samples.Samples`` on the device clock.
-    """
-    from estimator.io.session import SessionStreams, align, read_streams
-
-    streams = session if isinstance(session, SessionStreams) else read_streams(Path(session), config, robot)
-    timing = timing_from_calibration(calibration)
-    return align(streams, config, timing.time_offset, timing.joint_latency)
-
-
-# --------------------------------------------------------------------------- rotation tracks
-
-
-@dataclass
-class RotationTrack:
-    """The orientation of one body over time, on one clock.
-
-    Attributes:
-        stamps: (N,) strictly increasing [s].
-        quat_xyzw: (N, 4) unit quaternions (parent_R_body).
-        breaks: (N,) True where a sample starts a new piece (gap, relocalization): no
-            interpolation across the interval before it.
-        max_gap: [s] no interpolation across a longer interval.
-    """
-
-    stamps: np.ndarray
-    quat_xyzw: np.ndarray
-    breaks: np.ndarray | None = None
-    max_gap: float = 0.5
-
-    def __post_init__(self) -> None:
-        self.stamps = np.asarray(self.stamps, dtype=float)
-        q = np.asarray(self.quat_xyzw, dtype=float).reshape(-1, 4)
-        q = q / np.linalg.norm(q, axis=1, keepdims=True)
-        # Consecutive quaternions on one hemisphere (the shorter way between neighbours).
-        if len(q) > 1:
-            dots = np.einsum("ij,ij->i", q[1:], q[:-1])
-            sign = np.ones(len(q))
-            sign[1:] = np.cumprod(np.where(dots < 0, -1.0, 1.0))
-            q = q * sign[:, None]
-        self.quat_xyzw = q
-        if self.breaks is None:
-            self.breaks = np.zeros(len(self.stamps), dtype=bool)
-        self.breaks = np.asarray(self.breaks, dtype=bool)
-        bad = np.zeros(len(self.stamps), dtype=bool)  # bad[k]: interval (k-1, k) not to be crossed
-        if len(self.stamps) > 1:
-            bad[1:] = (np.diff(self.stamps) > self.max_gap) | self.breaks[1:]
-        self.bad = bad
-
-    @property
-    def span(self) -> tuple[float, float]:
-        return float(self.stamps[0]), float(self.stamps[-1])
-
-    def subset(self, mask: np.ndarray) -> RotationTrack:
-        """The samples where ``mask`` holds (a dropped stretch is a break)."""
-        idx = np.flatnonzero(mask)
-        breaks = self.breaks[idx].copy()
-        if len(idx) > 1:
-            breaks[1:] |= np.diff(idx) > 1
-        return RotationTrack(self.stamps[idx], self.quat_xyzw[idx], breaks, self.max_gap)
-
-    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Quaternions (len(t), 4) at times ``t`` (slerp between neighbours) and which are valid."""
-        t = np.asarray(t, dtype=float)
-        st = self.stamps
-        if len(st) < 2:
-            return np.tile(self.quat_xyzw[:1], (len(t), 1)), np.abs(t - st[0]) < 1e-12
-        valid = (t >= st[0]) & (t <= st[-1])
-        hi = np.clip(np.searchsorted(st, t, side="right"), 1, len(st) - 1)
-        lo = hi - 1
-        valid &= ~self.bad[hi]
-        frac = np.clip((t - st[lo]) / np.maximum(st[hi] - st[lo], 1e-12), 0.0, 1.0)
-        q0 = self.quat_xyzw[lo]
-        q1 = self.quat_xyzw[hi]
-        dot = np.clip(np.einsum("ij,ij->i", q0, q1), -1.0, 1.0)
-        theta = np.arccos(dot)
-        s = np.sin(theta)
-        small = s < 1e-9
-        s_safe = np.where(small, 1.0, s)
-        w0 = np.where(small, 1.0 - frac, np.sin((1.0 - frac) * theta) / s_safe)
-        w1 = np.where(small, frac, np.sin(frac * theta) / s_safe)
-        q = w0[:, None] * q0 + w1[:, None] * q1
-        q /= np.linalg.norm(q, axis=1, keepdims=True)
-        return q, valid
-
-
-class RobotSide:
-    """odom_R_mount at device times as the product of robot tracks, each with its own shift.
-
-    ``tracks`` are composed left to right (odometry, then the kinematics);
-    track k is sampled at ``t - shift_k`` (its stamps + shift_k = device time).
-    """
-
-    def __init__(self, tracks: list[RotationTrack], names: list[str]) -> None:
-        self.tracks = tracks
-        self.names = names
-
-    def at(self, t: np.ndarray, shifts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """odom_R_mount quaternions (len(t), 4) at device times ``t`` and which are valid."""
-        q = None
-        valid = np.ones(len(t), dtype=bool)
-        for track, s in zip(self.tracks, shifts):
-            qk, vk = track.sample(t - s)
-            q = qk if q is None else qmul(q, qk)
-            valid &= vk
-        return q, valid
-
-    def own_clock_grid(self, step: float) -> np.ndarray:
-        """A uniform grid [s] over the tracks' common span on the robot clock (empty if too short)."""
-        lo = max(tr.span[0] for tr in self.tracks)
-        hi = min(tr.span[1] for tr in self.tracks)
-        if hi - lo < 4 * step:
-            return np.zeros(0)
-        return np.arange(lo, hi, step)
-
-
-def track_from_quats(stamps: np.ndarray, quat_xyzw: np.ndarray, max_gap: float = 0.5,
-                     breaks: np.ndarray | None = None) -> RotationTrack:
-    """A rotation track from stamps (N,) [s] and quaternions (N, 4) xyzw, sorted and de-duplicated."""
-    stamps = np.asarray(stamps, dtype=float)
-    quat_xyzw = np.asarray(quat_xyzw, dtype=float).reshape(-1, 4)
-    order = np.argsort(stamps, kind="stable")
-    stamps, quat_xyzw = stamps[order], quat_xyzw[order]
-    keep = np.ones(len(stamps), dtype=bool)
-    keep[1:] = np.diff(stamps) > 0
-    b = None if breaks is None else np.asarray(breaks, dtype=bool)[order][keep]
-    return RotationTrack(stamps[keep], quat_xyzw[keep], b, max_gap)
-
-
 # --------------------------------------------------------------------------- coarse search
 
 
@@ -385,7 +100,7 @@ def rotation_speed(track: RotationTrack | RobotSide, grid: np.ndarray, half: flo
     else:
         Ra, va = track.sample(grid - half)
         Rb, vb = track.sample(grid + half)
-    speed = qangle(qmul(qconj(Ra), Rb)) / (2.0 * half)
+    speed = quat_angle(quat_mul(quat_conj(Ra), Rb)) / (2.0 * half)
     return speed, va & vb
 
 
@@ -522,8 +237,8 @@ def _device_pairs(device: RotationTrack, spans: tuple[float, ...] = PAIR_SPANS,
         B.append(b)
     a = np.concatenate(A) if A else np.zeros(0, int)
     b = np.concatenate(B) if B else np.zeros(0, int)
-    dB = qmul(qconj(device.quat_xyzw[a]), device.quat_xyzw[b])
-    turning = qangle(dB) >= MIN_PAIR_ROTATION
+    dB = quat_mul(quat_conj(device.quat_xyzw[a]), device.quat_xyzw[b])
+    turning = quat_angle(dB) >= MIN_PAIR_ROTATION
     return _Pairs(a[turning], b[turning], dB[turning])
 
 
@@ -545,11 +260,22 @@ def _kabsch(mount_vecs: np.ndarray, device_vecs: np.ndarray) -> np.ndarray | Non
 
 
 @dataclass
-class _Fit:
+class PairFit:
+    """One refinement's answer (``PairProblem.fit``).
+
+    Attributes:
+        shifts: (K,) the robot tracks' shifts [s] (stamp + shift = device time).
+        R_X: (B, 4) mount_R_device per rotation block, quaternions xyzw.
+        cov: covariance [s^2] of the free shift parameters (``p`` of ``PairProblem.fit``).
+        median: median rotation residual of the pairs [rad].
+        valid_pairs: how many device pairs the robot side answered.
+        converged: the Gauss-Newton steps became negligible within the iterations.
+    """
+
     shifts: np.ndarray
-    R_X: np.ndarray  # (B, 4) mount_R_device per rotation block, xyzw
-    cov: np.ndarray  # over the free shift parameters
-    median: float  # median |r| [rad]
+    R_X: np.ndarray
+    cov: np.ndarray
+    median: float
     valid_pairs: int
     converged: bool
 
@@ -580,12 +306,12 @@ def _rotation_blocks(mid: np.ndarray, length: float = ROTATION_BLOCK, min_pairs:
     return label[raw]
 
 
-class _Problem:
+class PairProblem:
     """Rotation hand-eye residuals of short device pairs against the robot side at shifted stamps.
 
     R_X has one value per ROTATION_BLOCK seconds: a tracker's orientation
-    wanders by a degree or two over minutes (VIO), a strap slips, and one
-    R_X for all would leave residuals that a wrong shift can match as well.
+    wanders slowly over minutes (VIO), a strap slips, and one R_X for all
+    would leave residuals that a wrong shift can match as well.
     """
 
     def __init__(self, device: RotationTrack, robot: RobotSide, pairs: _Pairs) -> None:
@@ -603,12 +329,12 @@ class _Problem:
         ta, tb = (self.ta, self.tb) if mask is None else (self.ta[mask], self.tb[mask])
         Ra, va = self.robot.at(ta, shifts)
         Rb, vb = self.robot.at(tb, shifts)
-        return qmul(qconj(Ra), Rb), va & vb
+        return quat_mul(quat_conj(Ra), Rb), va & vb
 
     @staticmethod
     def _residual(dA: np.ndarray, dB: np.ndarray, R_X: np.ndarray) -> np.ndarray:
         """Log(dB^-1 R_X^-1 dA R_X), (P, 3) [rad]: zero when A X = X B holds for the rotations."""
-        return qlog(qmul(qconj(dB), qmul(qconj(R_X), qmul(dA, R_X))))
+        return quat_log(quat_mul(quat_conj(dB), quat_mul(quat_conj(R_X), quat_mul(dA, R_X))))
 
     def residuals(self, shifts: np.ndarray, R_X: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """Residuals (P', 3) of the pairs in ``mask``; R_X (B, 4) per block."""
@@ -617,11 +343,11 @@ class _Problem:
 
     def initial_R_X(self, shifts: np.ndarray, mask: np.ndarray) -> np.ndarray | None:
         dA, _ = self.chords(shifts, mask)
-        q = _kabsch(qlog(dA), qlog(self.pairs.dB[mask]))
+        q = _kabsch(quat_log(dA), quat_log(self.pairs.dB[mask]))
         return None if q is None else np.tile(q, (self.n_blocks, 1))
 
     def fit(self, shifts0: np.ndarray, S: np.ndarray, iterations: int = 12, R_X0: np.ndarray | None = None,
-            restarts: int = 4) -> _Fit | None:
+            restarts: int = 4) -> PairFit | None:
         """Robust Gauss-Newton over R_X (3 per block) and p (shifts = shifts0 + S p).
 
         Returns None when too few pairs lie inside the robot streams or the
@@ -656,8 +382,8 @@ class _Problem:
             for k in range(3):
                 e = np.zeros(3)
                 e[k] = h
-                Jx[:, :, k] = (self._residual(dA, dB, qmul(Rk, qexp(e)))
-                               - self._residual(dA, dB, qmul(Rk, qexp(-e)))) / (2 * h)
+                Jx[:, :, k] = (self._residual(dA, dB, quat_mul(Rk, quat_exp(e)))
+                               - self._residual(dA, dB, quat_mul(Rk, quat_exp(-e)))) / (2 * h)
             Jp = np.zeros((len(r), 3, n_p))
             for k in range(n_p):
                 dp = np.zeros(n_p)
@@ -678,7 +404,7 @@ class _Problem:
             except np.linalg.LinAlgError:
                 return None
             dp_step = np.clip(step[n_x:], -margin, margin)
-            R_X = qmul(R_X, qexp(step[:n_x].reshape(B, 3)))
+            R_X = quat_mul(R_X, quat_exp(step[:n_x].reshape(B, 3)))
             p = p + dp_step
             if np.max(np.abs(dp_step), initial=0.0) < 1e-6 and np.max(np.abs(step[:n_x])) < 1e-9:
                 converged = True
@@ -692,7 +418,7 @@ class _Problem:
         med = float(np.median(norm))
         w = _huber_weights(norm, med)
         cov = self._sandwich(Jx, Jp, r, w, ok, blk, n_p)
-        return _Fit(shifts, R_X, cov, med, int(ok.sum()), converged)
+        return PairFit(shifts, R_X, cov, med, int(ok.sum()), converged)
 
     def _normal_equations(self, Jx: np.ndarray, Jp: np.ndarray, r: np.ndarray, w: np.ndarray, blk: np.ndarray,
                           n_p: int) -> tuple[np.ndarray, np.ndarray]:
@@ -751,7 +477,7 @@ def _huber_weights(norm: np.ndarray, median: float) -> np.ndarray:
     return np.where(norm <= c, 1.0, c / np.maximum(norm, 1e-15))
 
 
-def _best_fit(problem: _Problem, fits: list[_Fit]) -> _Fit:
+def _best_fit(problem: PairProblem, fits: list[PairFit]) -> PairFit:
     """The fit that explains the device's motion best: a Huber cost over every device pair.
 
     Pairs the robot side does not answer at a fit's shift cost as much as a
@@ -772,14 +498,27 @@ def _best_fit(problem: _Problem, fits: list[_Fit]) -> _Fit:
     return fits[int(np.argmin(costs))]
 
 
-def _search(device: RotationTrack, robot: RobotSide, time_cfg: TimeConfig, prior_shift: float,
-            pairs: _Pairs | None = None) -> tuple[OffsetEstimate, _Fit | None, _Problem | None]:
-    """Coarse candidates plus the prior, each refined with one common shift; the best one."""
+def search_offset(device: RotationTrack, robot: RobotSide, time_cfg: TimeConfig, prior_shift: float
+                  ) -> tuple[OffsetEstimate, PairFit | None, PairProblem | None]:
+    """Coarse candidates plus the prior, each refined with one common shift of all robot tracks; the best one.
+
+    Args:
+        device: map_R_device on the device clock.
+        robot: the robot side (its tracks on the robot clock).
+        time_cfg: search range and acceptance thresholds; its ``offset`` is
+            kept when the device has too little rotation.
+        prior_shift: the configured shift [s], tried as a candidate and kept when the motion cannot tell.
+
+    Returns:
+        The estimate (the common shift as ``time_offset`` [s]); the winning fit
+        (None when nothing could be fitted); the problem, for further fits from
+        that answer (None when the device has too little rotation).
+    """
     candidates = coarse_offsets(device, robot, time_cfg.max_offset)
-    pairs = pairs if pairs is not None else _device_pairs(device)
+    pairs = _device_pairs(device)
     if len(pairs.a) < 20:
         return OffsetEstimate(time_cfg.offset, None, False, reason="too little rotation in the device motion"), None, None
-    problem = _Problem(device, robot, pairs)
+    problem = PairProblem(device, robot, pairs)
     best_corr = candidates[0][1] if candidates else float("nan")
     tried = [(s, c) for s, c in candidates if c >= time_cfg.min_correlation]
     starts = [s for s, _ in tried]
@@ -827,7 +566,7 @@ def estimate_time_offset(device_stamps: np.ndarray, device_quat_xyzw: np.ndarray
     time = time or TimeConfig()
     device = track_from_quats(device_stamps, device_quat_xyzw, max_gap)
     robot = RobotSide([track_from_quats(robot_stamps, robot_quat_xyzw, max_gap)], ["robot"])
-    est, _, _ = _search(device, robot, time, time.offset)
+    est, _, _ = search_offset(device, robot, time, time.offset)
     return est
 
 
@@ -879,160 +618,14 @@ def refine_timing(device_stamps: np.ndarray, device_quat_xyzw: np.ndarray,
     if len(pairs.a) < 20:
         return shifts, None, float("nan")
     S = np.eye(len(shifts)) if separate else np.ones((len(shifts), 1))
-    fit = _Problem(device, robot, pairs).fit(shifts, S, iterations=iterations)
+    fit = PairProblem(device, robot, pairs).fit(shifts, S, iterations=iterations)
     if fit is None:
         return shifts, None, float("nan")
     cov = S @ fit.cov @ S.T
     return fit.shifts, (cov if np.all(np.isfinite(cov)) else None), fit.median
 
 
-# --------------------------------------------------------------------------- sessions
-
-
-def _device_track(streams: SessionStreams, max_gap: float) -> RotationTrack:
-    from estimator.io.session import jump_stretches
-
-    dev = streams.device
-    keep = np.ones(len(dev.stamps), dtype=bool)
-    for start, end in jump_stretches(dev):
-        keep[start:end] = False  # in a wrong map frame
-    breaks = np.array([v != Event.OK for v in dev.verdicts], dtype=bool)
-    # A dropped stretch (inside a jump) is a break for the sample after it.
-    dropped_before = np.zeros(len(keep), dtype=bool)
-    dropped_before[1:] = ~keep[:-1]
-    breaks |= dropped_before
-    idx = np.flatnonzero(keep)
-    quat = np.array([dev.values[i].quat_xyzw for i in idx])
-    return RotationTrack(dev.stamps[idx], quat, breaks[idx], max_gap)
-
-
-def _pose_track(stream: Any, max_gap: float) -> RotationTrack:
-    quat = np.array([v.quat_xyzw for v in stream.values])
-    breaks = np.array([v == Event.GAP for v in stream.verdicts], dtype=bool)
-    return RotationTrack(stream.stamps, quat, breaks, max_gap)
-
-
-def _joint_track(stream: Any, robot: RobotModel, max_gap: float) -> RotationTrack:
-    """footprint_R_mount(q) at the joint stamps (thinned to 5 ms)."""
-    from estimator.io.session import interpolate_joints
-
-    st = stream.stamps
-    keep = np.ones(len(st), dtype=bool)
-    if len(st) > 2:
-        last = -np.inf
-        for k, t in enumerate(st):
-            if t - last >= 0.005:
-                last = t
-            else:
-                keep[k] = False
-    at = st[keep]
-    names, q = interpolate_joints(stream, at)
-    F = robot.footprint_T_mount_batch(names, q)
-    breaks = np.array([v == Event.GAP for v in stream.verdicts], dtype=bool)[keep]
-    return RotationTrack(at, Rotation.from_matrix(F[:, :3, :3]).as_quat(), breaks, max_gap)
-
-
-def _moves(track: RotationTrack | None, min_rotation: float = 0.05) -> bool:
-    """The track turns by at least ``min_rotation`` [rad] from its first orientation somewhere."""
-    if track is None or len(track.stamps) < 2:
-        return False
-    return bool(np.max(qangle(qmul(qconj(track.quat_xyzw[:1]), track.quat_xyzw))) >= min_rotation)
-
-
-def _log_hint(streams: SessionStreams, config: Config, robot_topic: str) -> float | None:
-    """The time_offset [s] the bag's receive times suggest, or None."""
-    lag = streams.log_minus_stamp
-    dev_topic = config.topics.device_pose
-    if dev_topic not in lag or robot_topic not in lag:
-        return None
-    # log - stamp = recorder - sender clock (+ transport): the difference is device - robot.
-    return lag[robot_topic] - lag[dev_topic]
-
-
-def estimate_timing(streams: SessionStreams, config: Config) -> Timing:
-    """Clock offset and joint latency of a session's streams (``estimator.io.session.SessionStreams``).
-
-    See the module docstring for the method and the rules for weak evidence.
-    """
-    tcfg = config.time
-    has_joints = streams.robot is not None and streams.joints is not None
-    no_latency = "config" if has_joints else "none"
-    latency0 = tcfg.joint_latency if has_joints else 0.0
-
-    def kept(details: dict[str, Any]) -> Timing:
-        return Timing(tcfg.offset, None, latency0, None, "config", no_latency, details)
-
-    if not tcfg.estimate:
-        return kept({"estimated": False})
-    max_gap = config.validation.max_gap
-    device = _device_track(streams, max_gap)
-    tracks: list[RotationTrack] = []
-    names: list[str] = []
-    if streams.robot is None:
-        tracks.append(_pose_track(streams.mount, max_gap))
-        names.append("mount")
-    else:
-        if streams.odom is not None:
-            tracks.append(_pose_track(streams.odom, max_gap))
-            names.append("odom")
-        if streams.joints is not None:
-            tracks.append(_joint_track(streams.joints, streams.robot, max_gap))
-            names.append("joints")
-    if not tracks:
-        return kept({"reason": "no robot stream"})
-    moving = dict(zip(names, (_moves(tr) for tr in tracks)))
-    if not any(moving.values()):
-        return kept({"reason": "the robot side never turns"})
-    robot = RobotSide(tracks, names)
-    # Prior shifts (stamp -> device time) of each stream: the configured timing.
-    prior = {"mount": tcfg.offset, "odom": tcfg.offset, "joints": tcfg.offset - tcfg.joint_latency}
-    first_moving = next(n for n in names if moving[n])
-    # One common shift first: coarse search, candidates, the best refined.
-    est, fit, problem = _search(device, robot, tcfg, prior[first_moving])
-    details: dict[str, Any] = {
-        "correlation": None if not math.isfinite(est.correlation) else round(float(est.correlation), 4),
-        "candidates": [[round(o, 4), round(c, 4)] for o, c in est.candidates],
-        "streams": names,
-    }
-    if fit is None or not est.accepted:
-        details["reason"] = est.reason
-        log.info("time offset not estimated: %s; keeping %.4f s", est.reason, tcfg.offset)
-        return kept(details)
-    details["rotation_residual_median"] = round(fit.median, 6)
-    details["pairs"] = fit.valid_pairs
-    details["short_pair_rotation_xyzw"] = [round(float(v), 6) for v in fit.mean_R_X]
-    shift = float(fit.shifts[0])
-    std = est.std
-    if names == ["mount"]:
-        return Timing(shift, std, 0.0, None, "motion", "none", details)
-    if moving.get("odom") and moving.get("joints"):
-        # Odometry and joints both turn the mount: their shifts apart (offset and latency both seen).
-        fit2 = problem.fit(fit.shifts.copy(), np.eye(2), R_X0=fit.R_X)
-        if fit2 is not None:
-            C = fit2.cov
-            sd = np.sqrt(np.maximum(np.diag(C), 0.0))
-            lat_sd = math.sqrt(max(C[0, 0] + C[1, 1] - 2 * C[0, 1], 0.0))
-            if sd[0] <= tcfg.max_std and lat_sd <= tcfg.max_std:
-                details["rotation_residual_median"] = round(fit2.median, 6)
-                details["separate_shifts"] = True
-                s_odom, s_joint = float(fit2.shifts[0]), float(fit2.shifts[1])
-                return Timing(s_odom, float(sd[0]), s_odom - s_joint, lat_sd, "motion", "motion", details)
-            details["separate_shifts"] = False
-            details["separate_std"] = [round(float(sd[0]), 6), round(lat_sd, 6)]
-        details["latency_note"] = "odometry and joints could not be told apart: one common shift, the latency kept"
-        return Timing(shift, std, latency0, None, "motion", "config", details)
-    if moving.get("odom"):
-        # Only the base turns: the offset is seen, the latency is not.
-        return Timing(shift, std, latency0, None, "motion", no_latency, details)
-    # Only the joints turn the mount: one shift, offset - latency; split by the bag's receive times.
-    hint = _log_hint(streams, config, config.topics.joint_states)
-    offset = hint if hint is not None else tcfg.offset
-    source = "log_times" if hint is not None else "config"
-    latency = offset - shift
-    if abs(latency) > tcfg.max_joint_latency:
-        details["latency_note"] = (f"joint shift {shift:+.4f} s is {latency:+.4f} s from the {source} offset, "
-                                   f"beyond max_joint_latency: taken as a clock offset")
-        return Timing(shift, std, latency0, None, "motion", "config", details)
-    details["latency_note"] = ("no base rotation: only offset - latency is seen; the offset is "
-                               + ("the bag's receive-time hint" if hint is not None else "the configured one"))
-    return Timing(offset, None, latency, std, source, "motion", details)
+__all__ = [
+    "OffsetEstimate", "PairFit", "PairProblem", "coarse_offsets", "correlate_speeds", "estimate_time_offset",
+    "refine_time_offset", "refine_timing", "rotation_speed", "search_offset",
+]
