@@ -1,9 +1,12 @@
 """calib.yaml: the calibration result file, read and written.
 
-The keys are those of the interface reference (``mount_frame``,
-``translation``, ``rotation_xyzw``, ``std``, ``observability``) and
-slamcal's own (``covariance``: 6x6 in the order and axes of
-``core.calibration``; motions, residuals, timing, ...).
+The keys are those of the interface reference (docs/interface.md):
+``mount_frame``, ``translation``, ``rotation_xyzw``, ``std``,
+``observability``; and slamcal's own: ``covariance`` (6x6 in the order and
+axes of ``core.calibration``) and, kept in ``Calibration.extra``, motions,
+residuals and the timing (``time_offset``, ``joint_latency``, their stds,
+``time_sync``; read as ``Calibration.timing``, a
+``core.calibration.CalibrationTiming``).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from estimator.core.calibration import PARAMETERS, Calibration
 from estimator.core.files import atomic_write_text
 from estimator.core.plain import to_plain
 from estimator.errors import ConfigError
+
 
 def write_calibration(calibration: Calibration, path: str | Path) -> Path:
     """Write calib.yaml atomically (temp file, fsync, rename)."""
@@ -37,7 +41,7 @@ def write_calibration(calibration: Calibration, path: str | Path) -> Path:
 
 
 def read_calibration(path: str | Path) -> Calibration:
-    """Read calib.yaml (CONTRACT layout; slamcal's extra keys are kept in ``extra``).
+    """Read calib.yaml (the layout of the interface reference (docs/interface.md); slamcal's own keys go to ``extra``).
 
     Raises:
         ConfigError: missing file, not YAML, missing or malformed keys.

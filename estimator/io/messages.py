@@ -1,4 +1,4 @@
-"""ROS 2 messages of the contract, as CDR bytes and as plain numpy values.
+"""ROS 2 messages of the interface reference (docs/interface.md), as CDR bytes and as plain numpy values.
 
 One place turns messages into values and back, for session files and Zenoh
 alike. Decoding here does not validate: ``estimator.io.validate`` does, so that
