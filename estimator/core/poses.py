@@ -174,10 +174,15 @@ def quat_unwrap(q: np.ndarray) -> np.ndarray:
 
 
 def quat_slerp(q0: np.ndarray, q1: np.ndarray, frac: np.ndarray) -> np.ndarray:
-    """Spherical interpolation between unit quaternions (N, 4) xyzw at fractions (N,) in [0, 1].
+    """Spherical interpolation between unit quaternions xyzw, pair by pair.
 
-    ``q0`` and ``q1`` are taken as they are (no sign flip): pass neighbours on
-    one hemisphere (``quat_unwrap``) for the shorter arc. Returns (N, 4), unit length.
+    Args:
+        q0, q1: (N, 4) the ends, taken as they are (no sign flip): pass
+            neighbours on one hemisphere (``quat_unwrap``) for the shorter arc.
+        frac: (N,) in [0, 1]: 0 gives ``q0``, 1 gives ``q1``.
+
+    Returns:
+        (N, 4) unit quaternions xyzw.
     """
     dot = np.clip(np.einsum("ij,ij->i", q0, q1), -1.0, 1.0)
     theta = np.arccos(dot)
@@ -218,6 +223,11 @@ def quat_angle_between(q1: Any, q2: Any) -> float:
     """Rotation angle [rad] between two unit quaternions xyzw, either order (plain math: the per-pose path)."""
     dot = abs(q1[0] * q2[0] + q1[1] * q2[1] + q1[2] * q2[2] + q1[3] * q2[3])
     return 2.0 * math.acos(min(1.0, dot))
+
+
+def rotation_angle(T: np.ndarray) -> float:
+    """Rotation angle [rad] of one (4, 4) transform or (3, 3) rotation, in [0, pi]."""
+    return math.acos(max(-1.0, min(1.0, (np.trace(T[:3, :3]) - 1.0) / 2.0)))
 
 
 def tq_from_matrix(T: np.ndarray) -> tuple[list[float], list[float]]:

@@ -1,17 +1,19 @@
 """Plain pose trajectories (TUM, CSV, OpenCV station pairs) in and out, and two of them as a session.
 
-Two formats, one pose per line, stamps in seconds, metres, quaternion xyzw:
+Three formats: two with one pose per line (stamps in seconds, metres,
+quaternion xyzw) and one of matrices:
 
 - TUM: ``stamp tx ty tz qx qy qz qw``, whitespace-separated, ``#`` comments
   (what ``evo`` reads and writes);
 - CSV: ``t, x, y, z, qx, qy, qz, qw``, comma-separated, no header (the
-  layout of the ETH Zurich hand-eye datasets in ``data/real/``);
+  layout of the ETH Zurich hand-eye datasets);
 - OpenCV YAML station pairs (``opencv``): 4x4 matrices ``T1_i`` (mount)
   and ``T2_i`` (device) of static stations i, no stamps (CamOdoCal's
   ``TransformPairsInput.yml``); station i gets the stamp i seconds.
 
-``import_trajectories`` (the ``slamcal import`` command is ``timing.importing``) turns two of them, the mount's (``T_odom_mount``) and the
-device's (``T_map_device``), into a session that ``slamcal calibrate`` reads:
+``import_trajectories`` (the ``slamcal import`` command is
+``timing.importing``'s) turns two of them, the mount's (``T_odom_mount``) and
+the device's (``T_map_device``), into a session that ``slamcal calibrate`` reads:
 ``DIR/session`` (rosbag2 MCAP: ``/device/pose`` in frame ``map``,
 ``/mount/pose`` in frame ``odom``) and ``DIR/config.yaml`` (no robot.urdf).
 Rows are sorted by stamp and repeated stamps dropped (the first row kept);

@@ -348,11 +348,11 @@ class StreamOrder:
             point = np.asarray(t)
             lever = float(np.linalg.norm(point - self._anchor))
             moved = float(np.linalg.norm(residual[:3, :3] @ point + residual[:3, 3] - point))
-            res_angle = math.acos(max(-1.0, min(1.0, (np.trace(residual[:3, :3]) - 1.0) / 2.0)))
+            res_angle = poses.rotation_angle(residual)
             # A return undoes most of the offset: never accept a residual half as large as the
             # offset itself, whatever the device's own motion (noisy poses would match anything).
             offset_moved = float(np.linalg.norm(self._offset[:3, :3] @ point + self._offset[:3, 3] - point))
-            offset_angle = math.acos(max(-1.0, min(1.0, (np.trace(self._offset[:3, :3]) - 1.0) / 2.0)))
+            offset_angle = poses.rotation_angle(self._offset)
             tol_angle = min(3.0 * slack_r, 0.5 * offset_angle) + MIN_JUMP_ROTATION
             tol_dist = min(3.0 * (slack_t + slack_r * lever), 0.5 * offset_moved) + MIN_JUMP_TRANSLATION
             if res_angle <= tol_angle and moved <= tol_dist:

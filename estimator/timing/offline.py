@@ -146,6 +146,7 @@ def apply_calibration_timing(session: str | Path | SessionStreams, config: Confi
 
 
 def _device_track(streams: SessionStreams, max_gap: float) -> RotationTrack:
+    """map_R_device at the device stamps, the poses inside relocalization jumps left out (every event a break)."""
     dev = streams.device
     keep = np.ones(len(dev.stamps), dtype=bool)
     for start, end in jump_stretches(dev):
