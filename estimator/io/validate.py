@@ -56,6 +56,7 @@ import numpy as np
 
 from estimator.config import ValidationConfig
 from estimator.core import poses
+from estimator.core.poses import quat_angle_between
 from estimator.core.events import Event, Reason
 from estimator.core.samples import InputReport
 from estimator.io.messages import JointValue, PlaneValue, PoseValue
@@ -219,6 +220,11 @@ def check_plane(
     return PlaneValue(np.array([c / norm for c in coef]))
 
 
+# The common verdict, bound once: an Enum member lookup through its class is slow in
+# CPython 3.11, and ``StreamOrder.check`` runs per message.
+_OK = Event.OK
+
+
 class StreamOrder:
     """Stamp order, gaps and (for the device pose) relocalization jumps on one stream.
 
@@ -302,7 +308,7 @@ class StreamOrder:
                 self.report.add(self.topic, stamp, Reason.OUT_OF_ORDER,
                                 f"stamp {stamp:.9f} s is {last - stamp:.6f} s before the previous one")
                 return Event.OUT_OF_ORDER
-        verdict = Event.OK
+        verdict = _OK
         dt = 0.0 if last is None else stamp - last
         if last is not None and dt > self.max_gap:
             # Reported where the silence began, like a fault one points at on a plot.
@@ -315,7 +321,7 @@ class StreamOrder:
         q = tuple(quat_xyzw)  # type: ignore[arg-type]
         if self._t:
             dist = math.dist(t, self._t)
-            angle = poses.quat_angle_between(q, self._q)
+            angle = quat_angle_between(q, self._q)
             # A jump is fast and a discontinuity: far beyond the last normal step too
             # (a device whipped around fast, but smoothly, is not relocalising).
             fast = (dist > self.speed * dt and dist > MIN_JUMP_TRANSLATION
