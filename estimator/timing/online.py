@@ -86,9 +86,11 @@ class Shifts:
     t0: float = 0.0
 
     def odom_at(self, t: float) -> float:
+        """The odometry (and /mount/pose) shift [s] at device time ``t`` [s]."""
         return self.odom + self.skew * (t - self.t0)
 
     def joints_at(self, t: float) -> float:
+        """The joint-state shift [s] at device time ``t`` [s]."""
         return self.joints + self.skew * (t - self.t0)
 
 
@@ -466,14 +468,17 @@ class OnlineTiming:
 
     @property
     def offset(self) -> float:
+        """The clock offset, device minus robot clock [s]."""
         return float(self.x[0])
 
     @property
     def latency(self) -> float:
+        """The joint latency [s]."""
         return float(self.x[2])
 
     @property
     def skew(self) -> float:
+        """The clock skew: the offset's rate of change [s/s]."""
         return float(self.x[1])
 
     def stds(self) -> tuple[float, float]:
@@ -506,6 +511,7 @@ class OnlineTiming:
         }
 
     def state(self) -> dict[str, Any]:
+        """The estimate as plain data for the daemon's state file (``restore`` reads it)."""
         return {"x": [float(v) for v in self.x], "P": [[float(v) for v in row] for row in self.P],
                 "stamp": self._stamp, "source": self.source}
 

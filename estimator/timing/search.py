@@ -342,6 +342,7 @@ class PairProblem:
         return self._residual(dA, self.pairs.dB[mask], R_X[self.block[mask]])
 
     def initial_R_X(self, shifts: np.ndarray, mask: np.ndarray) -> np.ndarray | None:
+        """A starting R_X (B, 4) xyzw, the same for every block: the rotation axes aligned (None without rotation)."""
         dA, _ = self.chords(shifts, mask)
         q = _kabsch(quat_log(dA), quat_log(self.pairs.dB[mask]))
         return None if q is None else np.tile(q, (self.n_blocks, 1))

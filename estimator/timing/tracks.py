@@ -49,6 +49,7 @@ class RotationTrack:
 
     @property
     def span(self) -> tuple[float, float]:
+        """The first and last stamp [s]."""
         return float(self.stamps[0]), float(self.stamps[-1])
 
     def subset(self, mask: np.ndarray) -> RotationTrack:
