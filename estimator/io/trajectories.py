@@ -1,17 +1,19 @@
 """Plain pose trajectories (TUM, CSV, OpenCV station pairs) in and out, and two of them as a session.
 
-Two formats, one pose per line, stamps in seconds, metres, quaternion xyzw:
+Three formats: two with one pose per line (stamps in seconds, metres,
+quaternion xyzw) and one of matrices:
 
 - TUM: ``stamp tx ty tz qx qy qz qw``, whitespace-separated, ``#`` comments
   (what ``evo`` reads and writes);
 - CSV: ``t, x, y, z, qx, qy, qz, qw``, comma-separated, no header (the
-  layout of the ETH Zurich hand-eye datasets in ``data/real/``);
+  layout of the ETH Zurich hand-eye datasets);
 - OpenCV YAML station pairs (``opencv``): 4x4 matrices ``T1_i`` (mount)
   and ``T2_i`` (device) of static stations i, no stamps (CamOdoCal's
   ``TransformPairsInput.yml``); station i gets the stamp i seconds.
 
-``import_trajectories`` (the ``slamcal import`` command is ``timing.importing``) turns two of them, the mount's (``T_odom_mount``) and the
-device's (``T_map_device``), into a session that ``slamcal calibrate`` reads:
+``import_trajectories`` (the ``slamcal import`` command is
+``timing.importing``'s) turns two of them, the mount's (``T_odom_mount``) and
+the device's (``T_map_device``), into a session that ``slamcal calibrate`` reads:
 ``DIR/session`` (rosbag2 MCAP: ``/device/pose`` in frame ``map``,
 ``/mount/pose`` in frame ``odom``) and ``DIR/config.yaml`` (no robot.urdf).
 Rows are sorted by stamp and repeated stamps dropped (the first row kept);
@@ -27,6 +29,7 @@ import numpy as np
 import yaml
 
 from estimator.core import poses
+from estimator.core.events import Reason
 from estimator.core.files import atomic_write_text
 from estimator.io import validate
 from estimator.io.bags import SessionWriter
@@ -131,14 +134,14 @@ def read_rows(path: Path, fmt: str, report: InputReport | None,
     stamps = rows[:, 0]
     running = np.maximum.accumulate(stamps)
     for i in np.flatnonzero(stamps[1:] < running[:-1]) + 1:
-        report.add(topic, float(stamps[i]), "out_of_order",
+        report.add(topic, float(stamps[i]), Reason.OUT_OF_ORDER,
                    f"line {lines[i]} comes after stamp {running[i - 1]:.6f}; sorted by stamp")
     order = np.argsort(stamps, kind="stable")
     rows, lines = rows[order], lines[order]
     repeat = np.zeros(len(rows), dtype=bool)
     repeat[1:] = rows[1:, 0] == rows[:-1, 0]
     for i in np.flatnonzero(repeat):
-        report.add(topic, float(rows[i, 0]), "duplicate_stamp", f"line {lines[i]} repeats a stamp; dropped")
+        report.add(topic, float(rows[i, 0]), Reason.DUPLICATE_STAMP, f"line {lines[i]} repeats a stamp; dropped")
     rows, lines = rows[~repeat], lines[~repeat]
     quats = np.empty((len(rows), 4))
     for i, row in enumerate(rows):
