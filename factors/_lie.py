@@ -12,6 +12,8 @@ PoseLike = gtsam.Pose3 | np.ndarray
 """A pose as `gtsam.Pose3` or a 4x4 homogeneous numpy matrix."""
 
 E3 = np.array([0.0, 0.0, 1.0])
+_EX = np.array([1.0, 0.0, 0.0])
+_EY = np.array([0.0, 1.0, 0.0])
 
 
 def as_pose3(T: PoseLike) -> gtsam.Pose3:
@@ -60,18 +62,24 @@ def normalize_plane(n: np.ndarray, d: float) -> tuple[np.ndarray, float]:
 
 
 def tangent_basis(n: np.ndarray) -> np.ndarray:
-    """Return a fixed orthonormal basis (2, 3) of the plane orthogonal to unit `n`.
+    """Return a fixed orthonormal basis (2, 3) of the plane orthogonal to unit `n`; (N, 2, 3) for (N, 3).
 
-    Rows `b1, b2` are such that `(b1, b2, n)` is right-handed. The choice only
-    depends on `n`, so residuals expressed in it are stable from call to call.
+    Rows `b1, b2` are such that `(b1, b2, n)` is right-handed: `b1 = n x h / |n x h|`
+    and `b2 = n x b1`, with the helper `h = x` unless `|n_x| >= 0.9`, then `h = y`.
+    The choice only depends on `n`, so residuals expressed in it are stable from
+    call to call. The one rule for every floor-plane basis (the floor residual,
+    the floor conditioning of footprint covariances, the simulator's sideways
+    direction).
     """
     n = np.asarray(n, dtype=float)
-    helper = np.zeros(3)
-    helper[int(np.argmin(np.abs(n)))] = 1.0
+    helper = np.where(np.abs(n[..., :1]) < 0.9, _EX, _EY)
     b1 = np.cross(n, helper)
-    b1 /= np.linalg.norm(b1)
+    if b1.ndim == 1:
+        b1 /= np.linalg.norm(b1)
+    else:
+        b1 /= np.linalg.norm(b1, axis=-1, keepdims=True)
     b2 = np.cross(n, b1)
-    return np.stack([b1, b2])
+    return np.stack([b1, b2], axis=-2)
 
 
 def min_rotation_batch(z: np.ndarray, n: np.ndarray) -> np.ndarray:

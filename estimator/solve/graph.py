@@ -44,7 +44,7 @@ import factors
 from estimator.core import poses
 from estimator.core.calibration import Calibration, PARAMETERS
 from estimator.config import Config
-from factors._lie import tangent_basis
+from factors import tangent_basis
 
 # The mount pose from encoders: a few joints of noise `joint_position`, with
 # lever arms of a few decimetres (as estimator.solve.calibrate models it).
@@ -440,12 +440,9 @@ def footprint_covariances(
         H = np.zeros((len(n), 3, 6))
         H[:, 0, :3] = n
         # Tilt: rotations about the horizontal directions (any basis of them will do).
-        helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
-        b1 = np.cross(n, helper)
-        b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
-        b2 = np.cross(n, b1)
-        H[:, 1, 3:] = b1
-        H[:, 2, 3:] = b2
+        basis = tangent_basis(n)
+        H[:, 1, 3:] = basis[:, 0]
+        H[:, 2, 3:] = basis[:, 1]
         P = ros[ok]
         Rm = np.diag(noise.floor**2)
         PHt = P @ np.swapaxes(H, 1, 2)
@@ -514,16 +511,12 @@ class FloorTerms:
             return None
         n = plane[:3] / norm
         d = float(plane[3]) / norm
-        helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        b1 = np.cross(n, helper)
-        b1 /= np.linalg.norm(b1)
-        b2 = np.cross(n, b1)
+        b1, b2 = tangent_basis(n)
         H = np.zeros((3, 6))
         H[0, :3] = n
         H[1, 3:] = b1
         H[2, 3:] = b2
-        a = tangent_basis(n)[0]
-        flip = 2.0 * np.outer(a, a) - np.eye(3)
+        flip = 2.0 * np.outer(b1, b1) - np.eye(3)
         return cls(plane, n, d, (float(n[0]), float(n[1]), float(n[2])), H, np.ascontiguousarray(H.T), flip,
                    np.diag(noise.floor**2))
 
