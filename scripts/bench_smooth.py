@@ -37,7 +37,7 @@ from estimator.solve import graph as g
 from estimator.solve import smooth as sm
 from estimator.io.calibfile import read_calibration
 from estimator.config import Config
-from estimator.sim.evaluate import horizontal_errors
+from estimator.sim.metrics import horizontal_errors
 from estimator.core.kinematics import RobotModel
 from estimator.io.session import read_session
 from estimator.sim.simulate import SimOptions, load_truth, simulate

@@ -246,7 +246,7 @@ def long_run(session_folder: Path, rate: float, out: Path, calibration: Path | N
         calibration: X's prior; default DIR/truth/extrinsic.yaml.
         progress: called with one line now and then (None: quiet).
     """
-    from estimator.solve import graph as g
+    from estimator.sim.metrics import horizontal_errors
     from estimator.io import messages as msgs
     from estimator.wire import zenoh_io as zio
     from estimator.wire import tools as zt
@@ -350,7 +350,7 @@ def long_run(session_folder: Path, rate: float, out: Path, calibration: Path | N
         idx = np.clip(np.searchsorted(truth.stamps, answer_stamps[:n]), 0, n_truth - 1)
         T = np.tile(np.eye(4), (n, 1, 1))
         T[:, :3, 3] = answer_xyz[:n]
-        err = g.horizontal_errors(T, truth.map_T_footprint[idx], np.asarray(truth.scenario["floor_coef"]))
+        err = horizontal_errors(T, truth.map_T_footprint[idx], np.asarray(truth.scenario["floor_coef"]))
         rms = float(math.sqrt(np.mean(err**2)))
     walls = np.array([t for t, _ in rss])
     mbs = np.array([m for _, m in rss])

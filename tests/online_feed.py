@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from rosbags.highlevel import AnyReader
 
-from estimator.solve import graph as g
+from estimator.sim.metrics import horizontal_errors
 from estimator.io import messages as msgs
 from estimator.core.calibration import Calibration
 from estimator.config import Config
@@ -35,7 +35,7 @@ class Fed:
         truth = load_truth(folder)
         idx = np.searchsorted(truth.stamps, self.stamps)
         assert np.allclose(truth.stamps[idx], self.stamps, atol=1e-6)
-        return g.horizontal_errors(self.map_T_footprint, truth.map_T_footprint[idx],
+        return horizontal_errors(self.map_T_footprint, truth.map_T_footprint[idx],
                                    np.asarray(truth.scenario["floor_coef"]))
 
 

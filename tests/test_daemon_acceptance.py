@@ -23,7 +23,7 @@ import pytest
 import yaml
 
 from estimator.wire.run import make_estimator
-from estimator.solve import graph as g
+from estimator.sim.metrics import horizontal_errors
 from estimator.io import messages as msgs
 from estimator.core import poses
 from estimator.wire import zenoh_io as zio
@@ -60,7 +60,7 @@ def _horizontal(folder: Path, stamps: np.ndarray, T: np.ndarray) -> np.ndarray:
     truth = load_truth(folder)
     idx = np.searchsorted(truth.stamps, stamps)
     assert np.allclose(truth.stamps[idx], stamps, atol=1e-6)
-    return g.horizontal_errors(T, truth.map_T_footprint[idx], np.asarray(truth.scenario["floor_coef"]))
+    return horizontal_errors(T, truth.map_T_footprint[idx], np.asarray(truth.scenario["floor_coef"]))
 
 
 def _config(folder: Path) -> Config:

@@ -21,6 +21,7 @@ import yaml
 
 from estimator.core.interface import DevicePose, Estimator, FloorSample, JointSample, OdomSample
 from estimator.solve import graph as g
+from estimator.sim.metrics import horizontal_errors
 from estimator.solve import online
 from estimator.core import poses
 from estimator.core.calibration import Calibration
@@ -58,8 +59,8 @@ def rotation_error_deg(A: np.ndarray, B: np.ndarray) -> float:
 def test_swing_online_footprint_beats_the_uncorrected_one(swing):
     cal = read_calibration(swing.folder / "calibration_supplied.yaml")
     stamps, T, cov = run_online(swing.samples, swing.config, cal)
-    err = g.horizontal_errors(T, swing.truth_footprint, swing.floor)
-    err_raw = g.horizontal_errors(uncorrected(swing, cal), swing.truth_footprint, swing.floor)
+    err = horizontal_errors(T, swing.truth_footprint, swing.floor)
+    err_raw = horizontal_errors(uncorrected(swing, cal), swing.truth_footprint, swing.floor)
     assert np.array_equal(stamps, swing.samples.stamps)
     assert err.max() < 0.10, f"online max horizontal error {err.max():.3f} m"
     assert err_raw.max() > 0.30, f"uncorrected max horizontal error {err_raw.max():.3f} m"
@@ -70,7 +71,7 @@ def test_drift_online_tracks_the_slipping_strap(drift):
     cal = read_calibration(drift.folder / "truth" / "extrinsic.yaml")  # X at the start
     est = OnlineEstimator(drift.config, cal, background=False)
     _, T, _ = run_online(drift.samples, drift.config, cal, estimator=est)
-    err = g.horizontal_errors(T, drift.truth_footprint, drift.floor)
+    err = horizontal_errors(T, drift.truth_footprint, drift.floor)
     rms = float(np.sqrt(np.mean(err**2)))
     assert rms < 0.02, f"online RMS horizontal error {rms:.4f} m"
     X_end = est.calibration().mount_T_device
@@ -105,7 +106,7 @@ def test_a_gtsam_failure_is_recovered_and_counted(swing):
     assert "Indetermina" in health["last_solver_failure"]
     assert health["rebuilds"] >= 1 and health["state"] == "ok"
     assert est.keyframes > 60  # it went on after the failure
-    err = g.horizontal_errors(T, swing.truth_footprint, swing.floor)
+    err = horizontal_errors(T, swing.truth_footprint, swing.floor)
     assert err.max() < 0.10
 
 
@@ -229,8 +230,8 @@ def test_state_round_trips_and_a_restart_resumes_as_accurate(drift):
     est2.restore(state)
     assert np.allclose(est2.calibration().mount_T_device, est1.calibration().mount_T_device, atol=1e-9)
     _, T2, _ = run_online(second, drift.config, cal, estimator=est2)
-    e1 = g.horizontal_errors(T1, drift.truth_footprint[:half], drift.floor)
-    e2 = g.horizontal_errors(T2, drift.truth_footprint[half:], drift.floor)
+    e1 = horizontal_errors(T1, drift.truth_footprint[:half], drift.floor)
+    e2 = horizontal_errors(T2, drift.truth_footprint[half:], drift.floor)
     n5 = int(5 * 30)  # five seconds of poses
     before, after = e1[-n5:].max(), e2[:n5].max()
     assert after < max(1.5 * before, 0.005), f"after restart {after:.4f} m, before {before:.4f} m"
@@ -272,7 +273,7 @@ def test_background_solver_answers_at_once_and_catches_up(swing):
             est._wake.set()
             time.sleep(0.02)
         assert est.pending() == 0 and est.keyframes >= 80
-        err = g.horizontal_errors(T, swing.truth_footprint, swing.floor)
+        err = horizontal_errors(T, swing.truth_footprint, swing.floor)
         assert err.max() < 0.10
         cal_now = est.calibration()
         assert cal_now.mount_frame == swing.samples.mount_frame

@@ -220,9 +220,9 @@ def test_the_daemon_holds_poses_back_for_late_joints_and_publishes_its_timing(si
         values = [msgs.pose_from_msg(a) for a in answers]
         T = poses.from_tq(np.array([v.translation for v in values]), np.array([v.quat_xyzw for v in values]))
         idx = np.searchsorted(truth.stamps, stamps)
-        from estimator.solve import graph as g
+        from estimator.sim.metrics import horizontal_errors
 
-        err = g.horizontal_errors(T, truth.map_T_footprint[idx], np.asarray(truth.scenario["floor_coef"]))
+        err = horizontal_errors(T, truth.map_T_footprint[idx], np.asarray(truth.scenario["floor_coef"]))
         results[hold] = (stamps, err, status, attachments)
     s0, e0, _, _ = results[0.0]
     s1, e1, status, attachments = results[0.4]

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from estimator.solve import graph as g
+from estimator.sim.metrics import horizontal_errors
 from estimator.io import messages as msgs
 from estimator.solve import smooth as sm
 from estimator.core.kinematics import RobotModel
@@ -52,10 +53,10 @@ def rms(e: np.ndarray) -> float:
 def test_swing_smoothing_and_no_adjust(swing):
     cal = read_calibration(swing.folder / "calibration_supplied.yaml")
     result = sm.smooth(swing.samples, swing.config, cal)
-    err = g.horizontal_errors(result.map_T_footprint, swing.truth_footprint, swing.floor)
+    err = horizontal_errors(result.map_T_footprint, swing.truth_footprint, swing.floor)
     assert err.max() < 0.05, f"smoothed max horizontal error {err.max():.3f} m"
     raw = sm.smooth(swing.samples, swing.config, cal, adjust=False)
-    err_raw = g.horizontal_errors(raw.map_T_footprint, swing.truth_footprint, swing.floor)
+    err_raw = horizontal_errors(raw.map_T_footprint, swing.truth_footprint, swing.floor)
     assert err_raw.max() > 0.30, f"--no-adjust max horizontal error {err_raw.max():.3f} m"
     # --no-adjust is exactly the calibration's X, no graph, no alignment.
     assert np.allclose(raw.map_T_footprint, uncorrected(swing, cal), atol=1e-12)
@@ -66,9 +67,9 @@ def test_swing_smoothing_and_no_adjust(swing):
 def test_drift_smoothing_beats_online(drift):
     cal = read_calibration(drift.folder / "truth" / "extrinsic.yaml")
     result = sm.smooth(drift.samples, drift.config, cal)
-    err = g.horizontal_errors(result.map_T_footprint, drift.truth_footprint, drift.floor)
+    err = horizontal_errors(result.map_T_footprint, drift.truth_footprint, drift.floor)
     _, T_online, _ = run_online(drift.samples, drift.config, cal)
-    err_online = g.horizontal_errors(T_online, drift.truth_footprint, drift.floor)
+    err_online = horizontal_errors(T_online, drift.truth_footprint, drift.floor)
     assert rms(err) < 0.01, f"smoothed RMS {rms(err):.4f} m"
     assert rms(err) < rms(err_online), f"smoothed RMS {rms(err):.4f} m, online {rms(err_online):.4f} m"
     # X(t) follows the slip over the whole session, start and end alike.
@@ -217,6 +218,6 @@ def test_swing_smoothing_with_the_estimated_joint_latency(swing):
     result = sm.smooth(timed, swing.config, calibration)
     truth = load_truth(swing.folder)
     idx = np.searchsorted(truth.stamps, timed.stamps)
-    error = g.horizontal_errors(result.map_T_footprint, truth.map_T_footprint[idx],
+    error = horizontal_errors(result.map_T_footprint, truth.map_T_footprint[idx],
                                 np.asarray(truth.scenario["floor_coef"]))
     assert error.max() < 0.02, error.max()

@@ -58,13 +58,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from estimator.core import poses
-from estimator.core.calibration import Calibration, PARAMETERS
+from estimator.core.calibration import PARAMETERS
 from estimator.io.calibfile import read_calibration, write_calibration
 from estimator.config import Config
 from estimator.errors import InputError, SessionError
+from estimator.sim.metrics import CalibrationErrors, calibration_errors, horizontal_errors
 
 log = logging.getLogger(__name__)
 
@@ -113,28 +113,6 @@ class TrajectoryErrors:
 
 
 @dataclass
-class CalibrationErrors:
-    """A calibration against the true X.
-
-    Attributes:
-        path: the calib.yaml (None: given in memory).
-        translation: ``|t - t_true|`` [m].
-        rotation: angle of ``R_true^T R`` [rad].
-        per_parameter: tx ty tz [m] (``t - t_true``) and rx ry rz [rad]
-            (rotation vector of ``R R_true^T``), mount axes.
-        std: the calibration's reported 1-sigma per parameter [m, rad].
-        observability: per parameter, as in calib.yaml.
-    """
-
-    path: Path | None
-    translation: float
-    rotation: float
-    per_parameter: dict[str, float]
-    std: dict[str, float]
-    observability: dict[str, str]
-
-
-@dataclass
 class Evaluation:
     """What ``evaluate`` found in a session folder."""
 
@@ -152,32 +130,7 @@ class Evaluation:
         raise KeyError(label)
 
 
-# --------------------------------------------------------------------------- errors
-
-
-def horizontal_errors(map_T_footprint: np.ndarray, truth_map_T_footprint: np.ndarray, floor_coef: np.ndarray) -> np.ndarray:
-    """Footprint position errors with their component along the floor normal removed [m].
-
-    Args:
-        map_T_footprint: (N, 4, 4) estimates; truth_map_T_footprint: (N, 4, 4).
-        floor_coef: (4,) the floor plane ``[a, b, c, d]`` in map (only the normal is used).
-    """
-    n = np.asarray(floor_coef, dtype=float)[:3]
-    n = n / np.linalg.norm(n)
-    e = np.asarray(map_T_footprint)[:, :3, 3] - np.asarray(truth_map_T_footprint)[:, :3, 3]
-    e = e - (e @ n)[:, None] * n
-    return np.linalg.norm(e, axis=1)
-
-
-def calibration_errors(calibration: Calibration, true_mount_T_device: np.ndarray, path: Path | None = None) -> CalibrationErrors:
-    """The calibration error against the true X (see ``CalibrationErrors``)."""
-    X = np.asarray(calibration.mount_T_device.matrix(), dtype=float)
-    T = np.asarray(true_mount_T_device, dtype=float)
-    dt = X[:3, 3] - T[:3, 3]
-    dr = Rotation.from_matrix(X[:3, :3] @ T[:3, :3].T).as_rotvec()
-    per = {p: float(v) for p, v in zip(PARAMETERS, np.r_[dt, dr])}
-    return CalibrationErrors(path, float(np.linalg.norm(dt)), float(np.linalg.norm(dr)), per,
-                             calibration.std, dict(calibration.observability))
+# --------------------------------------------------------------------------- footprint trajectories
 
 
 def read_footprints(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -557,7 +510,7 @@ def main(args: argparse.Namespace) -> int:
 
 
 __all__ = [
-    "CalibrationErrors", "Evaluation", "TrajectoryErrors", "add_arguments", "build_figure", "calibration_errors", "compute_outputs",
-    "default_paths", "evaluate", "find_calibration", "format_summary", "horizontal_errors", "main",
+    "Evaluation", "TrajectoryErrors", "add_arguments", "build_figure", "compute_outputs",
+    "default_paths", "evaluate", "find_calibration", "format_summary", "main",
     "plot_evaluation", "read_footprints", "trajectory_errors",
 ]

@@ -649,20 +649,6 @@ def pose3_matrix(X: gtsam.Pose3) -> np.ndarray:
     return np.asarray(X.matrix(), dtype=float)
 
 
-def horizontal_errors(map_T_footprint: np.ndarray, truth: np.ndarray, floor: np.ndarray) -> np.ndarray:
-    """Footprint position errors projected on the floor plane [m] (normal component removed).
-
-    Args:
-        map_T_footprint: (N, 4, 4) estimates; truth: (N, 4, 4).
-        floor: (4,) or (N, 4) planes (only the normal is used).
-    """
-    n = np.broadcast_to(np.asarray(floor, dtype=float)[..., :3], (len(truth), 3))
-    n = n / np.linalg.norm(n, axis=1, keepdims=True)
-    e = map_T_footprint[:, :3, 3] - truth[:, :3, 3]
-    e = e - np.einsum("ij,ij->i", e, n)[:, None] * n
-    return np.linalg.norm(e, axis=1)
-
-
 def tangent_of(X_ref: gtsam.Pose3, X: gtsam.Pose3) -> np.ndarray:
     """``Logmap(X_ref^-1 X)`` [rot; trans]: how far X is from a reference."""
     return np.asarray(gtsam.Pose3.Logmap(X_ref.between(X)), dtype=float)
@@ -680,7 +666,6 @@ __all__ = [
     "footprint_covariances",
     "footprint_one",
     "guess_calibration",
-    "horizontal_errors",
     "interpolate_extrinsics",
     "keyframe_factors",
     "motion_factor",

@@ -24,7 +24,7 @@ import yaml
 import zenoh
 
 from estimator.wire import daemon as dm
-from estimator.solve import graph as g
+from estimator.sim.metrics import horizontal_errors
 from estimator.io import messages as msgs
 from estimator.core import poses
 from estimator.wire import zenoh_io as zio
@@ -240,7 +240,7 @@ def truth_errors(folder: Path, stamps: np.ndarray, T: np.ndarray) -> np.ndarray:
     truth = load_truth(folder)
     idx = np.clip(np.searchsorted(truth.stamps, stamps), 0, len(truth.stamps) - 1)
     assert np.allclose(truth.stamps[idx], stamps, atol=1e-6), "answers at stamps the truth does not have"
-    return g.horizontal_errors(T, truth.map_T_footprint[idx], np.asarray(truth.scenario["floor_coef"]))
+    return horizontal_errors(T, truth.map_T_footprint[idx], np.asarray(truth.scenario["floor_coef"]))
 
 
 def as_arrays(footprints: list[Footprint]) -> tuple[np.ndarray, np.ndarray]:

@@ -28,6 +28,7 @@ from rosbags.highlevel import AnyReader
 
 from estimator.solve import calibrate as cb
 from estimator.solve import graph as g
+from estimator.sim.metrics import horizontal_errors
 from estimator.io import messages as msgs
 from estimator.core import poses
 from estimator.solve import smooth as sm
@@ -99,7 +100,7 @@ def _errors(folder: Path, stamps: np.ndarray, T: np.ndarray, J: np.ndarray, fram
     assert np.allclose(truth.stamps[idx], stamps, atol=1e-6)
     want = truth.map_T_footprint[idx].copy()
     want[frame_J] = J @ want[frame_J]
-    return g.horizontal_errors(T, want, np.asarray(truth.scenario["floor_coef"]))
+    return horizontal_errors(T, want, np.asarray(truth.scenario["floor_coef"]))
 
 
 def _mm(e: np.ndarray) -> str:
