@@ -182,35 +182,64 @@ def read_tum(path: str | Path, report: InputReport | None = None) -> tuple[np.nd
     return read_trajectory(path, "tum", report)
 
 
-def write_tum(path: str | Path, stamps: np.ndarray, T: np.ndarray, header: str = "") -> Path:
+def format_tum(
+    stamps: np.ndarray, T: np.ndarray, header: str = "", *, stamps_ns: bool = False,
+    decimals: int | None = None, name: str = "TUM",
+) -> str:
+    """The text of a TUM file (``stamp tx ty tz qx qy qz qw``, one pose per line): what ``write_tum`` writes.
+
+    Args:
+        stamps: (N,) [s], strictly increasing; with ``stamps_ns``, integer
+            nanoseconds, written exactly as seconds with nine decimals.
+        T: (N, 4, 4) transforms [m].
+        header: optional comment text (each line written after ``# ``).
+        stamps_ns: the stamps are integer nanoseconds.
+        decimals: translations and quaternions in fixed point with this many
+            decimals; None: the shortest form that reads back to the same float.
+        name: the file named in errors.
+
+    Raises:
+        InputError: stamps not strictly increasing, or shapes that disagree.
+    """
+    stamps = np.asarray(stamps, dtype=np.int64 if stamps_ns else float).reshape(-1)
+    T = np.asarray(T, dtype=float).reshape(-1, 4, 4)
+    if len(stamps) != len(T):
+        raise InputError(f"{name}: {len(stamps)} stamps but {len(T)} poses")
+    if np.any(np.diff(stamps) <= 0):
+        raise InputError(f"{name}: TUM stamps must be strictly increasing")
+    t, q = poses.to_tq(T)
+    values = np.column_stack([t.reshape(-1, 3), q.reshape(-1, 4)]).tolist()
+    if stamps_ns:
+        stamp_text = [f"{s // 1_000_000_000}.{s % 1_000_000_000:09d}" for s in stamps.tolist()]
+    else:
+        stamp_text = [repr(s) for s in stamps.tolist()]
+    number = repr if decimals is None else (lambda v: f"{v:.{decimals}f}")
+    out = [f"# {line}\n" for line in header.splitlines()]
+    out.extend(f"{s} " + " ".join(map(number, row)) + "\n" for s, row in zip(stamp_text, values))
+    return "".join(out)
+
+
+def write_tum(
+    path: str | Path, stamps: np.ndarray, T: np.ndarray, header: str = "", *, stamps_ns: bool = False,
+    decimals: int | None = None,
+) -> Path:
     """Write a trajectory T_parent_child as TUM, atomically (temp file + rename).
 
     Numbers are written in the shortest form that reads back to the same
-    float, so a round trip is exact.
+    float, so a round trip is exact (``format_tum`` for the other forms).
 
     Args:
         path: the file to write (replaced if it exists).
-        stamps: (N,) [s], strictly increasing.
+        stamps: (N,) [s], strictly increasing (integer nanoseconds with ``stamps_ns``).
         T: (N, 4, 4) transforms [m].
         header: optional comment text (each line written after ``# ``).
+        stamps_ns, decimals: as for ``format_tum``.
 
     Raises:
         InputError: stamps not strictly increasing, or shapes that disagree.
     """
     path = Path(path)
-    stamps = np.asarray(stamps, dtype=float).reshape(-1)
-    T = np.asarray(T, dtype=float).reshape(-1, 4, 4)
-    if len(stamps) != len(T):
-        raise InputError(f"{path}: {len(stamps)} stamps but {len(T)} poses")
-    if np.any(np.diff(stamps) <= 0):
-        raise InputError(f"{path}: TUM stamps must be strictly increasing")
-    t, q = poses.to_tq(T)
-    t = t.reshape(-1, 3)
-    q = q.reshape(-1, 4)
-    out = [f"# {line}\n" for line in header.splitlines()]
-    table = np.column_stack([stamps, t, q]).tolist()
-    out.extend(" ".join(map(repr, row)) + "\n" for row in table)
-    atomic_write_text(path, "".join(out))
+    atomic_write_text(path, format_tum(stamps, T, header, stamps_ns=stamps_ns, decimals=decimals, name=str(path)))
     return path
 
 
@@ -278,4 +307,4 @@ def import_trajectories(
     return session
 
 
-__all__ = ["FORMATS", "import_trajectories", "read_rows", "read_trajectory", "read_tum", "write_tum"]
+__all__ = ["FORMATS", "format_tum", "import_trajectories", "read_rows", "read_trajectory", "read_tum", "write_tum"]
