@@ -62,7 +62,7 @@ def robots_dir() -> Path:
 
         return Path(slamcal_config.__file__).resolve().parent / "robots"
     except ImportError:
-        return Path(__file__).resolve().parent.parent / "config" / "robots"
+        return Path(__file__).resolve().parents[2] / "config" / "robots"
 
 
 def robot_config_path(robot: str) -> Path:
