@@ -27,7 +27,8 @@ import numpy as np
 import yaml
 
 from estimator.core import poses
-from estimator.solve.calibrate import calibrate, keyframes
+from estimator.solve.calibrate import calibrate
+from estimator.solve.pairs import keyframes
 from estimator.config import Config
 from estimator.core.kinematics import RobotModel
 from estimator.io.session import read_session

@@ -17,7 +17,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from estimator.solve.calibrate import calibrate, select_pairs, static_stretches
+from estimator.solve.calibrate import calibrate, static_stretches
+from estimator.solve.pairs import select_pairs
 from estimator.core.calibration import PARAMETERS
 from estimator.io.calibfile import read_calibration
 from estimator.cli import main as cli_main

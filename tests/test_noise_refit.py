@@ -66,6 +66,7 @@ def test_noisy_paths_do_not_drag_the_rotation(tmp_path: Path, seed: int) -> None
     through the lever arm: 0.09-0.14 deg off on these seeds, against 0.01-0.02.
     """
     from estimator.solve import calibrate as cal
+    from estimator.solve.pairs import select_pairs
 
     config, samples, X_true = _tracker_pair(tmp_path, seed, translation_noise=0.02)
     result = calibrate(samples, config)
@@ -74,7 +75,7 @@ def test_noisy_paths_do_not_drag_the_rotation(tmp_path: Path, seed: int) -> None
     assert 0.4 < res["noise_scale_rotation"] < 0.9  # below 1: the config also expects 0.7 mrad of mount noise
     e = _errors(result.calibration.mount_T_device, X_true)
     # The single-gain refinement, for comparison.
-    pairs = cal.select_pairs(samples, config)
+    pairs = select_pairs(samples, config)
     X0, _ = cal.closed_form_start(samples, pairs, config)
     X1, terms = cal.refine(samples, pairs, X0, config)
     gain = terms.motion_whitened_median / cal.CHI6_MEDIAN_NORM

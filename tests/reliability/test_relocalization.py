@@ -27,6 +27,7 @@ import pytest
 from rosbags.highlevel import AnyReader
 
 from estimator.solve import calibrate as cb
+from estimator.solve.pairs import select_pairs
 from estimator.solve import graph as g
 from estimator.sim.metrics import horizontal_errors
 from estimator.io import messages as msgs
@@ -141,7 +142,7 @@ def test_offline_the_jump_is_detected_and_nothing_spans_it(sessions, which, monk
     assert samples.map_segment[-1] == 1
 
     # Calibration: no motion pair spans a break.
-    pairs = cb.select_pairs(samples, config)
+    pairs = select_pairs(samples, config)
     assert len(pairs.i) > 100
     assert np.all(samples.map_segment[pairs.i] == samples.map_segment[pairs.j])
     intervals = [tuple(sorted((float(samples.stamps[i]), float(samples.stamps[j])))) for i, j in zip(pairs.i, pairs.j)]
