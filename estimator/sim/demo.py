@@ -21,8 +21,8 @@ With nothing but the install, into ``--out DIR`` (default: a new temporary folde
 
 Steps 3-5 run twice: with the bidir calibration (what a user does) and with
 the swing scenario's supplied calibration, about 1 deg and 5 mm off
-(``calibration_supplied.yaml``: the acceptance test of the daemon, issue 4;
-files ``*_supplied.tum``, ``evaluation_supplied.png``); ``--calibration
+(``calibration_supplied.yaml``: the daemon's acceptance test; files
+``*_supplied.tum``, ``evaluation_supplied.png``); ``--calibration
 bidir|supplied`` runs only one. The table says which calibration each row used.
 
 Exit status: 0 done; 1 the demo itself failed (the daemon did not answer, a
@@ -64,7 +64,7 @@ QUICK_RATE = 6.0
 PREFIX = "slamcal/demo"
 ANSWER_TIMEOUT = 10.0  # s after the replay for the last footprints
 CALIBRATIONS = ("bidir", "supplied")
-# The goals of the issues, shown beside the figures (max horizontal error [m]).
+# The acceptance goals, shown beside the figures (max horizontal error [cm]).
 GOALS = {("supplied", "uncorrected"): "> 30", ("supplied", "daemon"): "< 10", ("supplied", "smoothing"): "< 5"}
 
 

@@ -1,6 +1,6 @@
 """The daemon's estimator: X with drift, a fixed-lag smoother, an answer for every device pose.
 
-``OnlineEstimator`` implements ``estimator.wire.daemon.Estimator``. Two paths:
+``OnlineEstimator`` implements ``estimator.core.interface.Estimator``. Two paths:
 
 - the answer path (``on_device_pose``): kinematics at the device stamp, the
   latest estimate of X, the per-frame floor alignment about the mount origin
@@ -9,7 +9,7 @@
   ``graph.footprint_covariances`` for one pose, in plain small-matrix math,
   with what depends only on the estimate (X^-1, X's covariance in mount axes)
   computed once per estimate and what depends only on the floor once per
-  plane. Some 50 us here; it never waits for a solve.
+  plane. It never waits for a solve.
 - the solve path (``solve``): the keyframes chosen on the answer path (one
   every ``daemon.keyframe_interval`` s) go into an
   ``IncrementalFixedLagSmoother`` (iSAM2) keeping ``daemon.lag`` seconds of
@@ -20,21 +20,19 @@
 By default the solve runs on a thread of the estimator's own
 (``background=True``), woken per keyframe; with ``background=False`` the
 caller runs ``solve()`` (``run_online`` does, after each pose, so it is
-deterministic). iSAM2 calls hold the GIL for well under a millisecond here,
-which bounds what they add to an answer's latency.
+deterministic). An iSAM2 update holds the GIL only while it runs on one
+keyframe's factors, which bounds what it adds to an answer's latency.
 
 Bounded cost: the window holds ``lag / keyframe_interval`` keyframes. iSAM2
 leaves an empty slot in its factor list for each factor marginalisation
 removes (borglab/gtsam #1452); with ``findUnusedFactorSlots`` (the fixed-lag
 smoother's own default, which a bare ``ISAM2Params`` lacks) new factors fill
-those slots, so the list stays at the window's size (185 slots for 182
-factors over an hour of Pepper) and no periodic rebuild is needed: that
-rebuild, a batch elimination of the whole window, was the solver's slowest
-update (4-9 ms of CPU: 3-5x the median in the daemon, 6-9x alone). Should
-empty slots still pile up (more than ``MAX_EMPTY_SLOTS`` and more than the
-live factors), the smoother is rebuilt from its own factors (relinearised at
-the current estimate): a check at every keyframe that costs under a
-microsecond.
+those slots, so the list stays at the window's size and no periodic rebuild
+(a batch elimination of the whole window, the solver's slowest update) is
+needed. Should empty slots still pile up (more than ``MAX_EMPTY_SLOTS`` and
+more than the live factors), the smoother is rebuilt from its own factors
+(relinearised at the current estimate): a check of two counts at every
+keyframe.
 
 Failures: a GTSAM ``RuntimeError`` (indeterminate system), a non-finite or
 runaway estimate never leaves ``solve``: the smoother is rebuilt from the last
@@ -45,6 +43,11 @@ State (``state()`` / ``restore()``): X, its covariance, the drift from the
 calibration it started from, the time; a restart resumes from there (the
 covariance grown by the drift rate over the time it was down). A calib.yaml
 given at start wins over a saved state that started from another calibration.
+
+One job, one module: the estimator's inputs, both paths, its failure
+handling, health and state share one object's locks and caches, and
+``run_online`` is its in-process driver; the graph pieces it shares with
+smoothing live in ``estimator.solve.graph``.
 """
 
 from __future__ import annotations
