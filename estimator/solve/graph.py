@@ -44,7 +44,7 @@ import factors
 from estimator.core import poses
 from estimator.core.calibration import Calibration, PARAMETERS
 from estimator.config import Config
-from factors._lie import tangent_basis
+from factors import tangent_basis
 
 # The mount pose from encoders: a few joints of noise `joint_position`, with
 # lever arms of a few decimetres (as estimator.solve.calibrate models it).
@@ -440,12 +440,9 @@ def footprint_covariances(
         H = np.zeros((len(n), 3, 6))
         H[:, 0, :3] = n
         # Tilt: rotations about the horizontal directions (any basis of them will do).
-        helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
-        b1 = np.cross(n, helper)
-        b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
-        b2 = np.cross(n, b1)
-        H[:, 1, 3:] = b1
-        H[:, 2, 3:] = b2
+        basis = tangent_basis(n)
+        H[:, 1, 3:] = basis[:, 0]
+        H[:, 2, 3:] = basis[:, 1]
         P = ros[ok]
         Rm = np.diag(noise.floor**2)
         PHt = P @ np.swapaxes(H, 1, 2)
@@ -514,16 +511,12 @@ class FloorTerms:
             return None
         n = plane[:3] / norm
         d = float(plane[3]) / norm
-        helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        b1 = np.cross(n, helper)
-        b1 /= np.linalg.norm(b1)
-        b2 = np.cross(n, b1)
+        b1, b2 = tangent_basis(n)
         H = np.zeros((3, 6))
         H[0, :3] = n
         H[1, 3:] = b1
         H[2, 3:] = b2
-        a = tangent_basis(n)[0]
-        flip = 2.0 * np.outer(a, a) - np.eye(3)
+        flip = 2.0 * np.outer(b1, b1) - np.eye(3)
         return cls(plane, n, d, (float(n[0]), float(n[1]), float(n[2])), H, np.ascontiguousarray(H.T), flip,
                    np.diag(noise.floor**2))
 
@@ -656,20 +649,6 @@ def pose3_matrix(X: gtsam.Pose3) -> np.ndarray:
     return np.asarray(X.matrix(), dtype=float)
 
 
-def horizontal_errors(map_T_footprint: np.ndarray, truth: np.ndarray, floor: np.ndarray) -> np.ndarray:
-    """Footprint position errors projected on the floor plane [m] (normal component removed).
-
-    Args:
-        map_T_footprint: (N, 4, 4) estimates; truth: (N, 4, 4).
-        floor: (4,) or (N, 4) planes (only the normal is used).
-    """
-    n = np.broadcast_to(np.asarray(floor, dtype=float)[..., :3], (len(truth), 3))
-    n = n / np.linalg.norm(n, axis=1, keepdims=True)
-    e = map_T_footprint[:, :3, 3] - truth[:, :3, 3]
-    e = e - np.einsum("ij,ij->i", e, n)[:, None] * n
-    return np.linalg.norm(e, axis=1)
-
-
 def tangent_of(X_ref: gtsam.Pose3, X: gtsam.Pose3) -> np.ndarray:
     """``Logmap(X_ref^-1 X)`` [rot; trans]: how far X is from a reference."""
     return np.asarray(gtsam.Pose3.Logmap(X_ref.between(X)), dtype=float)
@@ -687,7 +666,6 @@ __all__ = [
     "footprint_covariances",
     "footprint_one",
     "guess_calibration",
-    "horizontal_errors",
     "interpolate_extrinsics",
     "keyframe_factors",
     "motion_factor",

@@ -27,7 +27,9 @@ import pytest
 from rosbags.highlevel import AnyReader
 
 from estimator.solve import calibrate as cb
+from estimator.solve.pairs import select_pairs
 from estimator.solve import graph as g
+from estimator.sim.metrics import horizontal_errors
 from estimator.io import messages as msgs
 from estimator.core import poses
 from estimator.solve import smooth as sm
@@ -99,7 +101,7 @@ def _errors(folder: Path, stamps: np.ndarray, T: np.ndarray, J: np.ndarray, fram
     assert np.allclose(truth.stamps[idx], stamps, atol=1e-6)
     want = truth.map_T_footprint[idx].copy()
     want[frame_J] = J @ want[frame_J]
-    return g.horizontal_errors(T, want, np.asarray(truth.scenario["floor_coef"]))
+    return horizontal_errors(T, want, np.asarray(truth.scenario["floor_coef"]))
 
 
 def _mm(e: np.ndarray) -> str:
@@ -140,7 +142,7 @@ def test_offline_the_jump_is_detected_and_nothing_spans_it(sessions, which, monk
     assert samples.map_segment[-1] == 1
 
     # Calibration: no motion pair spans a break.
-    pairs = cb.select_pairs(samples, config)
+    pairs = select_pairs(samples, config)
     assert len(pairs.i) > 100
     assert np.all(samples.map_segment[pairs.i] == samples.map_segment[pairs.j])
     intervals = [tuple(sorted((float(samples.stamps[i]), float(samples.stamps[j])))) for i, j in zip(pairs.i, pairs.j)]

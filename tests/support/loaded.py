@@ -9,7 +9,7 @@ import numpy as np
 
 from estimator.config import Config
 from estimator.core.samples import Samples
-from estimator.solve import graph as g
+from estimator.sim.metrics import horizontal_errors
 from estimator.io.session import read_session
 from estimator.sim.simulate import load_truth
 
@@ -43,4 +43,4 @@ def truth_errors(folder: Path, stamps: np.ndarray, T: np.ndarray) -> np.ndarray:
     truth = load_truth(folder)
     idx = np.clip(np.searchsorted(truth.stamps, stamps), 0, len(truth.stamps) - 1)
     assert np.allclose(truth.stamps[idx], stamps, atol=1e-6), "answers at stamps the truth does not have"
-    return g.horizontal_errors(T, truth.map_T_footprint[idx], np.asarray(truth.scenario["floor_coef"]))
+    return horizontal_errors(T, truth.map_T_footprint[idx], np.asarray(truth.scenario["floor_coef"]))
