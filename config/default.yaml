@@ -81,3 +81,15 @@ zenoh:
   connect: []                  # endpoints to connect to, e.g. tcp/127.0.0.1:7447 (--connect adds)
   listen: []                   # endpoints to listen on (--listen adds)
   multicast_scouting: true     # find peers on the LAN by multicast
+
+nav:                           # the navigation outputs (<prefix>/tf, <prefix>/pose)
+  map_frame: map               # the navigation map frame's name (z up, the floor at z = 0); the device's own map is
+                               #   told apart from it by role, not by name (it may be called map too)
+  transform_tolerance: 0.5     # s: map -> odom is stamped this far after the time it holds for (as AMCL does)
+  tf_rate: 20.0                # Hz: map -> odom re-sent this often, whether or not a device pose came
+  publish_odom: false          # also publish odom -> footprint from the device (for unusable wheel odometry)
+
+ros:                           # ROS 2 on Zenoh
+  profile: slamcal             # slamcal (<prefix>/... keys), bridge (zenoh-bridge-ros2dds keys) or rmw_zenoh
+  namespace: ""                # ROS namespace of slamcal's topics (bridge, rmw_zenoh)
+  domain_id: 0                 # ROS_DOMAIN_ID (rmw_zenoh)

@@ -149,6 +149,25 @@ class ZenohConfig:
 
 
 @dataclass(frozen=True)
+class NavConfig:
+    """The navigation outputs: the floor-aligned ``map`` frame (REP-105) and what a navigation stack consumes."""
+
+    map_frame: str = "map"  # the navigation map's frame name on the wire (z up, the floor at z = 0)
+    transform_tolerance: float = 0.5  # s: map -> odom is stamped this far after the time it was computed for
+    tf_rate: float = 20.0  # Hz: map -> odom is re-sent this often, whether or not a device pose came
+    publish_odom: bool = False  # also publish a continuous odom -> footprint from the device
+
+
+@dataclass(frozen=True)
+class RosConfig:
+    """How slamcal's streams meet ROS 2 on Zenoh."""
+
+    profile: str = "slamcal"  # slamcal (<prefix>/... keys), bridge (zenoh-bridge-ros2dds) or rmw_zenoh
+    namespace: str = ""  # the ROS namespace of slamcal's topics (bridge and rmw_zenoh)
+    domain_id: int = 0  # ROS_DOMAIN_ID (rmw_zenoh)
+
+
+@dataclass(frozen=True)
 class Config:
     """A whole slamcal config file."""
 
@@ -163,6 +182,8 @@ class Config:
     time: TimeConfig = field(default_factory=TimeConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    nav: NavConfig = field(default_factory=NavConfig)
+    ros: RosConfig = field(default_factory=RosConfig)
     source: Path | None = None  # the file this was read from (not a YAML key)
 
     @classmethod

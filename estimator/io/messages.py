@@ -20,6 +20,9 @@ JOINT_STATE = "sensor_msgs/msg/JointState"
 ODOMETRY = "nav_msgs/msg/Odometry"
 PLANE = "shape_msgs/msg/Plane"
 POSE_WITH_COVARIANCE = "geometry_msgs/msg/PoseWithCovarianceStamped"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
+OCCUPANCY_GRID = "nav_msgs/msg/OccupancyGrid"
 
 _T = TYPESTORE.types
 _Time = _T["builtin_interfaces/msg/Time"]

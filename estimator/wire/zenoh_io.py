@@ -49,6 +49,12 @@ FOOTPRINT_POSE = "footprint/pose"
 CALIBRATION = "calibration"
 STATUS = "status"
 MOUNT_POSE = "mount/pose"  # not a daemon input; replay/record carry it like any other stream
+# The navigation streams.
+INITIALPOSE = "initialpose"  # in: PoseWithCovarianceStamped in map (RViz's "2D Pose Estimate")
+DEVICE_POINTS = "device/points"  # in: PointCloud2 in the device's map
+TF = "tf"  # out: TFMessage, map -> odom
+POSE = "pose"  # out: PoseWithCovarianceStamped, the planar footprint in map
+MAP = "map"  # out: OccupancyGrid in map
 
 INPUT_KEYS = (DEVICE_POSE, JOINT_STATES, ODOM, FLOOR)
 OUTPUT_KEYS = (FOOTPRINT_POSE, CALIBRATION, STATUS)
