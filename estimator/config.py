@@ -94,7 +94,7 @@ class CalibrationConfig:
 
 @dataclass(frozen=True)
 class TimeConfig:
-    """Clock offset and joint-state latency (estimator.timing.timesync).
+    """Clock offset and joint-state latency (``estimator.timing``).
 
     Signs: ``offset`` is device clock minus robot clock (calib.yaml's
     ``time_offset``): a robot stamp u is device time u + offset. A joint state

@@ -64,7 +64,7 @@ QUICK_RATE = 6.0
 PREFIX = "slamcal/demo"
 ANSWER_TIMEOUT = 10.0  # s after the replay for the last footprints
 CALIBRATIONS = ("bidir", "supplied")
-# The acceptance goals, shown beside the figures (max horizontal error [cm]).
+# The goals shown beside the figures (max horizontal error [cm]): the paper's bounds, and smoothing's own.
 GOALS = {("supplied", "uncorrected"): "> 30", ("supplied", "daemon"): "< 10", ("supplied", "smoothing"): "< 5"}
 
 
@@ -352,8 +352,8 @@ def format_table(result: DemoResult) -> str:
                          f"{goal:>6}")
             cal = ""
     if any(GOALS.get((r.calibration, "daemon")) for r in result.runs):
-        lines.append("  goal: the max the issues ask on the supplied calibration (daemon, uncorrected: issue 4; "
-                     "smoothing: issue 5)")
+        lines.append("  goal: the max footprint error slamcal holds itself to with a calibration 1 deg / 5 mm off "
+                     "(the paper: < 10 cm corrected where the uncorrected one exceeds 60 cm)")
     if result.timings:
         lines += ["", "time: " + ", ".join(f"{k} {v:.1f} s" for k, v in result.timings.items())
                   + f" (the daemon: {len(result.runs)} replays of {result.swing_duration:.0f} s at {result.rate:g}x)"]

@@ -511,7 +511,7 @@ def observability(X: gtsam.Pose3, terms: _Terms) -> dict[str, str]:
 def calibrate_session(path: str | Path, config: Config, robot: RobotModel | None = None) -> CalibrationResult:
     """Read a session, find its clock offset and joint latency, align it with them, and calibrate.
 
-    The timing search (``estimator.timing.timesync.estimate_timing``) always runs
+    The timing search (``estimator.timing.offline.estimate_timing``) always runs
     when ``config.time.estimate`` is on; when the motion cannot tell, the
     configured values (default 0: synchronised) stay, and calib.yaml says so
     (``time_sync``). ``time_offset`` (device minus robot clock [s]),
@@ -540,7 +540,7 @@ def calibrate(samples: Samples, config: Config, timing: Timing | None = None) ->
     Args:
         samples: aligned samples (``estimator.io.session.read_session`` / ``align``).
         config: the slamcal config.
-        timing: the ``estimator.timing.timesync.Timing`` the samples were aligned with
+        timing: the ``estimator.timing.offline.Timing`` the samples were aligned with
             (its keys go into calib.yaml: ``time_offset``, ``joint_latency``, ...).
 
     Raises:

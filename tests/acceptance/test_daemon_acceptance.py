@@ -1,8 +1,8 @@
-"""Issue 4's acceptance, end to end: simulated sessions replayed over real Zenoh into the daemon.
+"""The daemon end to end: simulated sessions replayed over real Zenoh into the daemon.
 
 The daemon runs the online estimator (fixed-lag iSAM2) in-process, listening
 on a free loopback port; the sessions are replayed faster than real time by
-``zenoh_tools.replay``; the footprints are collected by a subscriber peer.
+``wire.replay.replay``; the footprints are collected by a subscriber peer.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ def test_swing_through_the_daemon_with_a_wrong_calibration(simulated, tmp_path: 
     assert raw.max() > 0.30, raw.max()
     assert error.max() < 0.10, error.max()
     assert status["solver_failures"] == 0
-    # Issue 7's bound for the daemon on the lagging swing (< 3 cm) is asserted where the daemon
+    # The daemon's 3 cm bound on the lagging swing is asserted where the daemon
     # holds each pose back for the joints of its corrected time (daemon.hold_back, 5.7 mm there:
     # tests/timing/test_online_timing.py). Answering at once, as here, the latest joints stand in: 2.4 cm
     # on a quiet machine, more when joint states reach the worker late under load.
@@ -150,7 +150,7 @@ def test_sigterm_and_restart_resume_as_accurate(simulated, tmp_path: Path) -> No
 
 
 def test_the_daemon_puts_robot_stamps_on_the_device_clock(simulated, tmp_path: Path) -> None:
-    """Issue 7: with calib.yaml's time_offset the daemon's footprints are right on unsynchronised clocks."""
+    """With calib.yaml's time_offset the daemon's footprints are right on unsynchronised clocks."""
     from estimator.solve.calibrate import calibrate_session
     from estimator.io.calibfile import write_calibration
 

@@ -1,4 +1,4 @@
-"""Fixtures of the reliability suite (issue 6); helpers live in ``tests.support``.
+"""Fixtures of the reliability suite; helpers live in ``tests.support``.
 
 The simulated sessions come from the top-level ``simulated`` fixture
 (tests/conftest.py), shared with the rest of the test run.

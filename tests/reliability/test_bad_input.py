@@ -1,4 +1,4 @@
-"""Issue 6, point 1: bad input, offline and in the daemon: a counted, named rejection, never a crash.
+"""Bad input, offline and in the daemon: a counted, named rejection, never a crash.
 
 - Every fault of the simulated ``faults`` scenario (Pepper, seed 0: NaN and
   inf positions, a zero and two non-unit quaternions, a duplicate and late

@@ -1,4 +1,4 @@
-"""Issue 6, point 3: 10,000 random and mutated payloads on each input key; the daemon stays up and answers.
+"""10,000 random and mutated payloads on each input key; the daemon stays up and answers.
 
 Seeded mutations of valid CDR messages (``tests.support.fuzz.mutate``: truncations, bit
 flips, lengths set to edge values and huge sequence lengths, NaN / inf / huge

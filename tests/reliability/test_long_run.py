@@ -1,4 +1,4 @@
-"""Issue 6, point 5: the long run, reduced for CI; ``scripts/long_run.py`` runs the full hour.
+"""The long run, reduced for CI; ``scripts/long_run.py`` runs the full hour.
 
 Ten minutes of a simulated Pepper at work (``drift``: device poses 30 Hz,
 joint states 100 Hz, odometry 50 Hz, the floor 1 Hz) replayed at 12x real

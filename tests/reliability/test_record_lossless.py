@@ -1,4 +1,4 @@
-"""Issue 6, point 6: ``slamcal record`` loses nothing.
+"""``slamcal record`` loses nothing.
 
 - Everything published while a recording runs is in the file, counted: a
   simulated ``faults`` session (bad payloads included, byte for byte)

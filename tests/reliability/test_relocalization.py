@@ -1,4 +1,4 @@
-"""Issue 6, point 2: a SLAM relocalization jump is detected, nothing spans it, the footprint is right after it.
+"""A SLAM relocalization jump is detected, nothing spans it, the footprint is right after it.
 
 Two sessions of the same Pepper head sweeps (seed 0):
 

@@ -1,4 +1,4 @@
-"""The simulator: sessions in CONTRACT's layout, whose truth the bag messages reproduce.
+"""The simulator: sessions in the interface reference's layout (docs/interface.md), whose truth the bag messages reproduce.
 
 Checks go from the bag (rosbags' AnyReader) through RobotModel and numpy,
 independently of the session reader.
@@ -30,7 +30,7 @@ from estimator.sim.simulate import (
     simulate,
 )
 
-CONTRACT_TYPES = {
+INTERFACE_TYPES = {
     "/device/pose": "geometry_msgs/msg/PoseStamped",
     "/joint_states": "sensor_msgs/msg/JointState",
     "/odom": "nav_msgs/msg/Odometry",
@@ -106,7 +106,7 @@ def test_every_scenario_writes_contract_topics_and_truth(simulated, bag_messages
         types = {c.topic: c.msgtype for c in reader.connections}
         assert reader.message_count == sum(len(v) for v in by_topic.values())
     for topic, msgtype in types.items():
-        assert CONTRACT_TYPES[topic] == msgtype
+        assert INTERFACE_TYPES[topic] == msgtype
     assert ("/odom" in types) == (scenario in ("rover", "rover-nofloor", "drift"))
     assert ("/floor" in types) == (scenario != "rover-nofloor")
     assert {"/device/pose", "/joint_states"} <= set(types)

@@ -210,7 +210,7 @@ def test_gauss_newton_matches_levenberg_marquardt(swing):
 
 
 def test_swing_smoothing_with_the_estimated_joint_latency(swing):
-    """Issue 7: with the latency found on the session itself, smoothing's max error < 2 cm."""
+    """With the latency found on the session itself, smoothing's max error < 2 cm."""
     calibration = read_calibration(swing.folder / "calibration_supplied.yaml")
     timed, timing = sm.read_timed_session(swing.folder / "session", swing.config, RobotModel(swing.config.robot),
                                           calibration)

@@ -1,4 +1,4 @@
-"""Issue 7, online: the daemon's clock offset and joint latency as slowly varying estimates.
+"""Online: the daemon's clock offset and joint latency as slowly varying estimates.
 
 Real parts: simulated sessions (the shipped Pepper URDF and the rover), read
 from their bag files, fed to the online estimator (real GTSAM, real
@@ -237,7 +237,7 @@ def test_the_daemon_holds_poses_back_for_late_joints_and_publishes_its_timing(si
     print(f"\nswing over Zenoh: footprint RMS {1e3 * rms0:.1f} mm answering at once, {1e3 * rms1:.1f} mm held back; "
           f"max {1e3 * e0.max():.1f} vs {1e3 * e1.max():.1f} mm")
     assert rms1 < 0.7 * rms0, (rms0, rms1)
-    assert e1.max() < 0.02, e1.max()  # issue 7 asks < 3 cm of the daemon on swing
+    assert e1.max() < 0.02, e1.max()  # the daemon's bound on swing is 3 cm; with hold-back it does better
     # The timing in status and on /calibration.
     timing = status["calibration"]["timing"]
     assert timing["joint_latency_s"] == pytest.approx(0.15, abs=2e-3)

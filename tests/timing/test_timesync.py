@@ -1,4 +1,4 @@
-"""Clock offset and joint-state latency (estimator/timing/timesync.py), on synthetic, simulated and real data.
+"""Clock offset and joint-state latency (estimator/timing/: tracks, search, offline), on synthetic, simulated and real data.
 
 Signs: calib.yaml's ``time_offset`` is device minus robot clock; the
 simulator's ``clock_offset`` is robot minus device, so ``time_offset =
