@@ -6,6 +6,7 @@ closed-form solvers. Frames: `X = mount_T_device`; tangent order
 Nothing here reads files, YAML or Zenoh.
 """
 
+from ._lie import tangent_basis
 from .closed_form import (
     ClosedFormDiagnostics,
     HeightFit,
@@ -19,7 +20,6 @@ from .closed_form import (
 )
 from .floor import align_to_floor, align_to_floor_batch, floor_error, floor_factor, floor_factor_corrected
 from .handeye import handeye_error, handeye_factor, handeye_factor2, motion_covariance, motion_noise
-from ._lie import tangent_basis
 
 __all__ = [
     "ClosedFormDiagnostics",

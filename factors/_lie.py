@@ -5,8 +5,8 @@ Internal: numpy and gtsam only, no frames of their own; callers name frames.
 
 from __future__ import annotations
 
-import numpy as np
 import gtsam
+import numpy as np
 
 PoseLike = gtsam.Pose3 | np.ndarray
 """A pose as `gtsam.Pose3` or a 4x4 homogeneous numpy matrix."""

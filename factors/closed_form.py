@@ -16,11 +16,11 @@ translations in metres, angles in radians.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
-import numpy as np
 import gtsam
+import numpy as np
 
 from ._lie import PoseLike, as_matrix_batch, normalize_plane, skew
 

@@ -24,8 +24,8 @@ from __future__ import annotations
 from functools import partial
 from typing import Literal
 
-import numpy as np
 import gtsam
+import numpy as np
 
 from ._lie import PoseLike, as_matrix_batch, as_pose3, min_rotation_batch, normalize_plane, tangent_basis
 
@@ -33,7 +33,7 @@ Pivot = Literal["mount", "device"]
 
 
 def _jac_wrt_footprint(R: np.ndarray, n: np.ndarray, T_n: np.ndarray) -> np.ndarray:
-    """d r / d eps for `map_T_footprint * Exp(eps)`, eps = [w; v] in footprint axes (3x6)."""
+    """D r / d eps for `map_T_footprint * Exp(eps)`, eps = [w; v] in footprint axes (3x6)."""
     J = np.zeros((3, 6))
     J[0, 3:] = n @ R  # p' = p + R v
     # z' = R (e3 + w x e3): dz/dw = [-R[:,1], R[:,0], 0]

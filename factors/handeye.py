@@ -18,11 +18,11 @@ where `Jr^-1` is `gtsam.Pose3.LogmapDerivative`.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import partial
-from typing import Sequence
 
-import numpy as np
 import gtsam
+import numpy as np
 
 from ._lie import PoseLike, as_pose3
 

@@ -26,13 +26,13 @@ import gtsam
 import numpy as np
 import yaml
 
-from estimator.core import poses
-from estimator.solve.calibrate import calibrate
-from estimator.solve.pairs import keyframes
 from estimator.config import Config
+from estimator.core import poses
 from estimator.core.kinematics import RobotModel
 from estimator.io.session import read_session
 from estimator.sim.simulate import simulate
+from estimator.solve.calibrate import calibrate
+from estimator.solve.pairs import keyframes
 
 OPENCV_METHODS = ("TSAI", "PARK", "HORAUD", "ANDREFF", "DANIILIDIS")
 

@@ -46,18 +46,18 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from estimator.wire import daemon as dm
+from estimator.config import Config
+from estimator.core import poses
+from estimator.core.calibration import Calibration
 from estimator.core.interface import DevicePose, FootprintEstimate
 from estimator.io import messages as msgs
-from estimator.core import poses
-from estimator.wire import zenoh_io as zio
-from estimator.wire import replay as zt
-from estimator.core.calibration import Calibration
 from estimator.io.calibfile import read_calibration
-from estimator.config import Config
-from estimator.solve.online import OnlineEstimator, run_online
 from estimator.io.session import read_session
 from estimator.sim.simulate import SimOptions, simulate
+from estimator.solve.online import OnlineEstimator, run_online
+from estimator.wire import daemon as dm
+from estimator.wire import replay as zt
+from estimator.wire import zenoh_io as zio
 
 WINDOW = 600.0  # s of session time compared at each end of (b)
 WARMUP = 20  # round trips of (a) not counted (routes and caches settle)

@@ -39,14 +39,14 @@ from pathlib import Path
 import numpy as np
 
 import factors
+from estimator.config import Config
+from estimator.core.kinematics import RobotModel
+from estimator.io.calibfile import read_calibration
+from estimator.io.session import read_session
+from estimator.sim.metrics import horizontal_errors
+from estimator.sim.simulate import SimOptions, load_truth, simulate
 from estimator.solve import graph as g
 from estimator.solve import smooth as sm
-from estimator.io.calibfile import read_calibration
-from estimator.config import Config
-from estimator.sim.metrics import horizontal_errors
-from estimator.core.kinematics import RobotModel
-from estimator.io.session import read_session
-from estimator.sim.simulate import SimOptions, load_truth, simulate
 
 GOAL = 100.0  # x real time: an hour of session smoothed in under 36 s (see the docstring)
 

@@ -160,10 +160,10 @@ class LongRunResult:
 
 def serve(config_path: Path, calibration: Path | None, listen: str, state_file: Path, times_path: Path) -> int:
     """Run the daemon until SIGTERM; then write every keyframe update time to ``times_path`` (JSON)."""
-    from estimator.wire import daemon as dm
-    from estimator.io.calibfile import read_calibration
     from estimator.config import Config
+    from estimator.io.calibfile import read_calibration
     from estimator.solve.online import OnlineEstimator
+    from estimator.wire import daemon as dm
     from estimator.wire.common import install_stop_handlers
 
     config = Config.from_yaml(config_path)
@@ -257,12 +257,12 @@ def long_run(session_folder: Path, rate: float, out: Path, calibration: Path | N
         calibration: X's prior; default DIR/truth/extrinsic.yaml.
         progress: called with one line now and then (None: quiet).
     """
-    from estimator.sim.metrics import horizontal_errors
-    from estimator.io import messages as msgs
-    from estimator.wire import zenoh_io as zio
-    from estimator.wire import replay as zt
     from estimator.config import ZenohConfig
+    from estimator.io import messages as msgs
+    from estimator.sim.metrics import horizontal_errors
     from estimator.sim.simulate import load_truth
+    from estimator.wire import replay as zt
+    from estimator.wire import zenoh_io as zio
 
     out.mkdir(parents=True, exist_ok=True)
     calibration = calibration or session_folder / "truth" / "extrinsic.yaml"

@@ -13,7 +13,6 @@ from estimator.errors import ConfigError
 from tests.support.paths import ROOT
 
 
-
 def test_default_yaml_documents_every_key_with_its_default() -> None:
     config = Config.from_yaml(ROOT / "config" / "default.yaml")
     assert config == Config(source=config.source)

@@ -146,7 +146,8 @@ class Estimator(Protocol):
 
     def health(self) -> dict[str, Any]:
         """Health for the status: ``state`` (ok | waiting | degraded | failed),
-        ``residuals`` (dict), ``solver_failures`` (int), anything else useful."""
+        ``residuals`` (dict), ``solver_failures`` (int), anything else useful.
+        """
         ...
 
 

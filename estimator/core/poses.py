@@ -24,7 +24,6 @@ import gtsam
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-
 # --------------------------------------------------------------------------- transform batches (N, 4, 4)
 
 

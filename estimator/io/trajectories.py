@@ -28,15 +28,15 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from estimator.config import Config, TopicsConfig, ValidationConfig
 from estimator.core import poses
 from estimator.core.events import Reason
 from estimator.core.files import atomic_write_text
+from estimator.core.samples import InputReport
+from estimator.errors import InputError, SessionError
 from estimator.io import validate
 from estimator.io.bags import SessionWriter
-from estimator.config import Config, TopicsConfig, ValidationConfig
-from estimator.errors import InputError, SessionError
 from estimator.io.messages import PoseValue
-from estimator.core.samples import InputReport
 
 log = logging.getLogger(__name__)
 

@@ -56,8 +56,8 @@ import numpy as np
 
 from estimator.config import ValidationConfig
 from estimator.core import poses
-from estimator.core.poses import quat_angle_between
 from estimator.core.events import Event, Reason
+from estimator.core.poses import quat_angle_between
 from estimator.core.samples import InputReport
 from estimator.io.messages import JointValue, PlaneValue, PoseValue
 

@@ -50,8 +50,8 @@ import numpy as np
 from estimator.errors import ConfigError, SlamcalError
 
 if TYPE_CHECKING:
-    from estimator.core.calibration import Calibration
     from estimator.config import Config
+    from estimator.core.calibration import Calibration
 
 log = logging.getLogger(__name__)
 
@@ -118,13 +118,13 @@ def _daemon_footprints(folder: Path, config: Config, calibration: Calibration, r
     Returns:
         (stamps (M,), map_T_footprint (M, 4, 4), device poses replayed, the daemon's report as a dict).
     """
-    from estimator.wire import daemon as dm
-    from estimator.io import messages as msgs
-    from estimator.core import poses
-    from estimator.wire import zenoh_io as zio
-    from estimator.wire import replay as zt
     from estimator.config import ZenohConfig
+    from estimator.core import poses
+    from estimator.io import messages as msgs
     from estimator.solve.online import OnlineEstimator
+    from estimator.wire import daemon as dm
+    from estimator.wire import replay as zt
+    from estimator.wire import zenoh_io as zio
 
     zenoh_conf = ZenohConfig(mode="peer", multicast_scouting=False)
     config = dataclasses.replace(config, zenoh=zenoh_conf)
@@ -230,15 +230,15 @@ def run_demo(
     Raises:
         DemoError: a step failed; ConfigError: bad options.
     """
-    from estimator.sim import evaluate as ev
-    from estimator.solve import smooth as sm
-    from estimator.solve.calibrate import calibrate
-    from estimator.io.calibfile import read_calibration, write_calibration
     from estimator.config import Config
     from estimator.core.kinematics import RobotModel
+    from estimator.io.calibfile import read_calibration, write_calibration
     from estimator.io.session import read_session
-    from estimator.sim.simulate import SimOptions, load_truth, simulate
     from estimator.io.trajectories import write_tum
+    from estimator.sim import evaluate as ev
+    from estimator.sim.simulate import SimOptions, load_truth, simulate
+    from estimator.solve import smooth as sm
+    from estimator.solve.calibrate import calibrate
 
     for c in calibrations:
         if c not in CALIBRATIONS:

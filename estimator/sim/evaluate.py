@@ -59,11 +59,11 @@ from typing import Any
 
 import numpy as np
 
+from estimator.config import Config
 from estimator.core import poses
 from estimator.core.calibration import PARAMETERS
-from estimator.io.calibfile import read_calibration, write_calibration
-from estimator.config import Config
 from estimator.errors import InputError, SessionError
+from estimator.io.calibfile import read_calibration, write_calibration
 from estimator.sim.metrics import CalibrationErrors, calibration_errors, horizontal_errors
 
 log = logging.getLogger(__name__)
@@ -397,9 +397,9 @@ def compute_outputs(folder: str | Path, calibration: str | Path | None = None, *
     ``online.tum`` (``estimator.solve.online.run_online``), each only when missing
     (all with ``force``).
     """
-    from estimator.solve import smooth as sm
     from estimator.core.kinematics import RobotModel
     from estimator.io.trajectories import write_tum
+    from estimator.solve import smooth as sm
 
     folder = Path(folder)
     _check_folder(folder)

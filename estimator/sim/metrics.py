@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from estimator.core.calibration import Calibration, PARAMETERS
+from estimator.core.calibration import PARAMETERS, Calibration
 
 
 def horizontal_errors(map_T_footprint: np.ndarray, truth_map_T_footprint: np.ndarray, floor: np.ndarray) -> np.ndarray:

@@ -74,7 +74,16 @@ from estimator.io.trajectories import format_tum, read_tum
 from estimator.sim.faults import Fault, inject_faults
 from estimator.sim.robots import ROBOTS, SimRobot, load_robot, robot_config_path, robots_dir
 from estimator.sim.sampling import (
-    SimOptions, core_noise, drifted_ns, grid_ns, perturb, planar, random_unit, transform, true_s, written_ns,
+    SimOptions,
+    core_noise,
+    drifted_ns,
+    grid_ns,
+    perturb,
+    planar,
+    random_unit,
+    transform,
+    true_s,
+    written_ns,
 )
 from estimator.sim.scenarios import DEFAULT_DURATION, MIN_DURATION, SCENARIOS, Timeline, build_timeline, ease
 

@@ -31,12 +31,12 @@ import gtsam
 import numpy as np
 
 import factors
-from estimator.core import poses
-from estimator.core.calibration import Calibration, PARAMETERS, covariance_in_mount_axes
-from estimator.io.calibfile import write_calibration
 from estimator.config import Config
-from estimator.errors import CalibrationError, UndeterminedError
+from estimator.core import poses
+from estimator.core.calibration import PARAMETERS, Calibration, covariance_in_mount_axes
 from estimator.core.samples import Samples
+from estimator.errors import CalibrationError, UndeterminedError
+from estimator.io.calibfile import write_calibration
 from estimator.solve.pairs import MotionPairs, keyframes, odometry_scales, rescale_odometry, select_pairs
 from factors.world import world_error, world_factor
 

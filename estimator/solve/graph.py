@@ -41,9 +41,9 @@ import gtsam
 import numpy as np
 
 import factors
-from estimator.core import poses
-from estimator.core.calibration import Calibration, PARAMETERS
 from estimator.config import Config
+from estimator.core import poses
+from estimator.core.calibration import PARAMETERS, Calibration
 from factors import tangent_basis
 
 # The mount pose from encoders: a few joints of noise `joint_position`, with
@@ -502,7 +502,8 @@ class FloorTerms:
     @classmethod
     def of(cls, plane: np.ndarray | None, noise: GraphNoise) -> FloorTerms | None:
         """The terms of a plane [a, b, c, d]; None when it is missing, not finite or has no normal
-        (the frames the batch functions leave unaligned and unconditioned)."""
+        (the frames the batch functions leave unaligned and unconditioned).
+        """
         if plane is None:
             return None
         plane = np.array(plane, dtype=float).reshape(4)

@@ -19,7 +19,14 @@ from estimator.config import Config
 from estimator.core import poses
 from estimator.core.calibration import Calibration
 from estimator.core.events import Event
-from estimator.core.interface import CalibrationEstimate, DevicePose, FloorSample, FootprintEstimate, JointSample, OdomSample
+from estimator.core.interface import (
+    CalibrationEstimate,
+    DevicePose,
+    FloorSample,
+    FootprintEstimate,
+    JointSample,
+    OdomSample,
+)
 from estimator.core.kinematics import RobotModel
 from estimator.errors import ConfigError
 from estimator.timing.online import Shifts

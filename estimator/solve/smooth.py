@@ -39,17 +39,17 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from estimator.solve import graph as g
-from estimator.core import poses
-from estimator.io.bags import SessionWriter
-from estimator.core.calibration import Calibration, covariance_in_mount_axes
-from estimator.io.calibfile import read_calibration
 from estimator.config import Config
-from estimator.errors import ConfigError, SessionError
+from estimator.core import poses
+from estimator.core.calibration import Calibration, covariance_in_mount_axes
 from estimator.core.kinematics import RobotModel
-from estimator.progress import ProgressBar, ProgressFn
 from estimator.core.samples import Samples
+from estimator.errors import ConfigError, SessionError
+from estimator.io.bags import SessionWriter
+from estimator.io.calibfile import read_calibration
 from estimator.io.trajectories import write_tum
+from estimator.progress import ProgressBar, ProgressFn
+from estimator.solve import graph as g
 
 log = logging.getLogger(__name__)
 

@@ -495,7 +495,7 @@ def _best_fit(problem: PairProblem, fits: list[PairFit]) -> PairFit:
         if valid.any():
             r[valid] = np.linalg.norm(problem.residuals(f.shifts, f.R_X, valid), axis=1)
         huber = np.where(r <= c, 0.5 * r * r, c * r - 0.5 * c * c)
-        costs.append((float(np.sum(huber[valid]) + c * c * np.sum(~valid)) / len(valid)))
+        costs.append(float(np.sum(huber[valid]) + c * c * np.sum(~valid)) / len(valid))
     return fits[int(np.argmin(costs))]
 
 

@@ -18,9 +18,8 @@ from estimator.core.interface import Estimator
 from estimator.errors import ConfigError
 from estimator.io.calibfile import read_calibration
 from estimator.solve.passthrough import PassThroughEstimator
-from estimator.wire.daemon import run_daemon
 from estimator.wire.common import add_common_arguments, config_from_args, install_stop_handlers, keys_from_args
-
+from estimator.wire.daemon import run_daemon
 
 ESTIMATORS = ("pass-through", "online")
 
@@ -30,7 +29,9 @@ def make_estimator(kind: str, config: Config, calibration: Calibration | None) -
     if kind == "pass-through":
         return PassThroughEstimator(config, calibration)
     if kind == "online":
-        from estimator.solve.online import OnlineEstimator  # the solver stack loads only when asked for (lazy, same layer)
+        from estimator.solve.online import (
+            OnlineEstimator,  # the solver stack loads only when asked for (lazy, same layer)
+        )
 
         return OnlineEstimator(config, calibration)
     raise ConfigError(f"--estimator: unknown estimator '{kind}' (known: {', '.join(ESTIMATORS)})")

@@ -34,9 +34,9 @@ from dataclasses import dataclass
 import zenoh
 import zenoh.ext
 
-from estimator.io import messages as msgs
 from estimator.config import TopicsConfig, ZenohConfig
 from estimator.errors import ConfigError
+from estimator.io import messages as msgs
 
 log = logging.getLogger(__name__)
 

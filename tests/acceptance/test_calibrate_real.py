@@ -8,10 +8,10 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
-from estimator.solve.calibrate import calibrate
 from estimator.config import Config
 from estimator.io.session import read_session
 from estimator.io.trajectories import import_trajectories
+from estimator.solve.calibrate import calibrate
 from tests.support.paths import REAL_DATA
 
 REAL = REAL_DATA  # shared/data/real beside the checkout

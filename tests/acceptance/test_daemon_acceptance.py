@@ -17,16 +17,16 @@ import numpy as np
 import pytest
 import yaml
 
-from estimator.wire.run import make_estimator
-from estimator.io import messages as msgs
-from estimator.core import poses
-from estimator.wire import zenoh_io as zio
-from estimator.wire import replay as zt
-from estimator.io.calibfile import read_calibration
 from estimator.config import Config
+from estimator.core import poses
 from estimator.core.kinematics import RobotModel
+from estimator.io import messages as msgs
+from estimator.io.calibfile import read_calibration
 from estimator.io.session import read_session
 from estimator.sim.simulate import load_truth
+from estimator.wire import replay as zt
+from estimator.wire import zenoh_io as zio
+from estimator.wire.run import make_estimator
 from estimator.wire.zenoh_io import free_port
 from tests.support.daemon import RawClient, running_daemon, sim_config, write_config
 from tests.support.loaded import truth_errors
@@ -151,8 +151,8 @@ def test_sigterm_and_restart_resume_as_accurate(simulated, tmp_path: Path) -> No
 
 def test_the_daemon_puts_robot_stamps_on_the_device_clock(simulated, tmp_path: Path) -> None:
     """Issue 7: with calib.yaml's time_offset the daemon's footprints are right on unsynchronised clocks."""
-    from estimator.solve.calibrate import calibrate_session
     from estimator.io.calibfile import write_calibration
+    from estimator.solve.calibrate import calibrate_session
 
     folder = simulated("rover", "rover", 4, clock_offset=-35.0)
     config = sim_config(folder)

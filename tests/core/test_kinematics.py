@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 from estimator.config import Config, RobotConfig
-from estimator.errors import ConfigError
 from estimator.core.kinematics import RobotModel
+from estimator.errors import ConfigError
 
 
 def trans(x: float, y: float, z: float) -> np.ndarray:

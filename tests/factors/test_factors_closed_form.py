@@ -1,5 +1,5 @@
-import numpy as np
 import gtsam
+import numpy as np
 
 from factors import (
     handeye_closed_form,

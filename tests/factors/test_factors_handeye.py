@@ -1,6 +1,6 @@
+import gtsam
 import numpy as np
 import pytest
-import gtsam
 from gtsam.utils.numerical_derivative import numericalDerivative11, numericalDerivative21, numericalDerivative22
 
 from factors import (

@@ -14,16 +14,17 @@ import numpy as np
 import pytest
 import yaml
 from rosbags.rosbag1 import Writer as Ros1Writer
-from rosbags.rosbag2 import StoragePlugin, Writer as Ros2Writer
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Ros2Writer
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
 
-from estimator.io import messages as msgs
-from estimator.core import poses
-from estimator.io.bags import SessionWriter
 from estimator.config import Config
-from estimator.errors import SessionError
+from estimator.core import poses
 from estimator.core.kinematics import RobotModel
+from estimator.errors import SessionError
+from estimator.io import messages as msgs
+from estimator.io.bags import SessionWriter
 from estimator.io.session import read_session
 from estimator.sim.simulate import load_truth
 from tests.support.paths import ROOT

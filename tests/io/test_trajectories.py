@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from estimator.core import poses
-from estimator.timing import importing
 from estimator.config import Config
-from estimator.errors import InputError, SessionError
+from estimator.core import poses
 from estimator.core.samples import InputReport
+from estimator.errors import InputError, SessionError
 from estimator.io.session import read_session
 from estimator.io.trajectories import import_trajectories, read_trajectory, read_tum, write_tum
+from estimator.timing import importing
 from tests.support.paths import REAL_DATA
 
 REAL = REAL_DATA / "ethz_handeye_2017"  # shared/data/real beside the checkout

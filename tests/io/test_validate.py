@@ -11,11 +11,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from estimator.io import validate
 from estimator.config import ValidationConfig
 from estimator.core.events import Event
-from estimator.io.messages import JointValue, PlaneValue, PoseValue
 from estimator.core.samples import InputReport
+from estimator.io import validate
+from estimator.io.messages import JointValue, PlaneValue, PoseValue
 
 CFG = ValidationConfig()
 TOPIC = "/device/pose"

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 import yaml
 
+from estimator.config import Config
 from estimator.core import poses
 from estimator.core.calibration import Calibration
-from estimator.io.calibfile import write_calibration
-from estimator.config import Config
 from estimator.core.kinematics import RobotModel
+from estimator.io.calibfile import write_calibration
 from tests.support.daemon import Scene
 from tests.support.paths import ROOT
 

@@ -26,18 +26,18 @@ import yaml
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 
-from estimator.solve import calibrate as cb
 from estimator import cli
-from estimator.wire.run import make_estimator
-from estimator.sim import evaluate as ev
-from estimator.io import messages as msgs
-from estimator.solve import smooth as sm
-from estimator.wire import zenoh_io as zio
-from estimator.wire import replay as zt
-from estimator.io.calibfile import read_calibration, write_calibration
 from estimator.config import Config
+from estimator.io import messages as msgs
+from estimator.io.calibfile import read_calibration, write_calibration
 from estimator.io.session import read_session
+from estimator.sim import evaluate as ev
 from estimator.sim.simulate import load_truth
+from estimator.solve import calibrate as cb
+from estimator.solve import smooth as sm
+from estimator.wire import replay as zt
+from estimator.wire import zenoh_io as zio
+from estimator.wire.run import make_estimator
 from tests.support.daemon import Client, as_arrays, running_daemon, sim_config
 from tests.support.loaded import truth_errors
 
@@ -61,7 +61,7 @@ FAULT_REASONS = {  # scenario fault kind -> (reason offline, reason in the daemo
 
 @pytest.fixture(scope="module")
 def pair(simulated) -> dict:
-    """faults and bidir of the same seed, each calibrated and smoothed offline."""
+    """Faults and bidir of the same seed, each calibrated and smoothed offline."""
     out = {}
     for name in ("faults", "bidir"):
         folder = simulated("pepper", name, 0)
@@ -341,9 +341,9 @@ def test_config_floor_with_a_zero_normal_is_a_config_error(pair, tmp_path, capsy
 ])
 def test_finite_values_no_robot_means_are_rejected(make, reason):
     """Huge but finite numbers (a flipped exponent bit) would overflow the products downstream."""
-    from estimator.io import validate
     from estimator.config import ValidationConfig
     from estimator.core.samples import InputReport
+    from estimator.io import validate
 
     report = InputReport()
     assert validate.check_pose(make(), "/device/pose", report, ValidationConfig()) is None

@@ -21,11 +21,11 @@ import time
 import numpy as np
 import pytest
 
-from estimator.wire.run import make_estimator
 from estimator.core import poses
+from estimator.core.kinematics import RobotModel
 from estimator.wire import zenoh_io as zio
 from estimator.wire.inputs import MAX_PAYLOAD
-from estimator.core.kinematics import RobotModel
+from estimator.wire.run import make_estimator
 from tests.support.daemon import Client, running_daemon
 from tests.support.fuzz import mutate, valid_payloads
 
@@ -118,11 +118,11 @@ def test_fuzzed_messages_in_a_session_file_are_counted_not_fatal(simulated, tmp_
     from rosbags.highlevel import AnyReader
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from estimator.io import messages as msgs
-    from estimator.solve.calibrate import calibrate
     from estimator.config import Config
     from estimator.errors import SlamcalError
+    from estimator.io import messages as msgs
     from estimator.io.session import read_session
+    from estimator.solve.calibrate import calibrate
 
     folder = simulated("pepper", "bidir", 0)
     config = Config.from_yaml(folder / "config.yaml")

@@ -29,15 +29,15 @@ import yaml
 import zenoh
 from rosbags.highlevel import AnyReader
 
-from estimator.wire.run import make_estimator
 from estimator.io import messages as msgs
-from estimator.wire import zenoh_io as zio
 from estimator.wire import record as zrec
 from estimator.wire import replay as zt
+from estimator.wire import zenoh_io as zio
+from estimator.wire.run import make_estimator
 from estimator.wire.zenoh_io import free_port
 from tests.support.daemon import NO_SCOUTING, Client, running_daemon, sim_config
-from tests.support.processes import subprocess_env
 from tests.support.paths import ROOT
+from tests.support.processes import subprocess_env
 
 
 def _read(path: Path) -> dict[str, list[bytes]]:

@@ -26,19 +26,19 @@ import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 
-from estimator.solve import calibrate as cb
-from estimator.solve.pairs import select_pairs
-from estimator.solve import graph as g
-from estimator.sim.metrics import horizontal_errors
-from estimator.io import messages as msgs
-from estimator.core import poses
-from estimator.solve import smooth as sm
-from estimator.wire import replay as zt
-from estimator.io.bags import SessionWriter
 from estimator.config import Config
-from estimator.solve.online import OnlineEstimator
+from estimator.core import poses
+from estimator.io import messages as msgs
+from estimator.io.bags import SessionWriter
 from estimator.io.session import read_session
+from estimator.sim.metrics import horizontal_errors
 from estimator.sim.simulate import load_truth
+from estimator.solve import calibrate as cb
+from estimator.solve import graph as g
+from estimator.solve import smooth as sm
+from estimator.solve.online import OnlineEstimator
+from estimator.solve.pairs import select_pairs
+from estimator.wire import replay as zt
 from tests.support.daemon import Client, as_arrays, running_daemon, sim_config
 
 T_JUMP_AFTER = 30.0  # s after the session start: the permanent jump (inside the pitch sweeps)
@@ -62,7 +62,7 @@ def _device_poses(folder: Path) -> dict[float, np.ndarray]:
 
 @pytest.fixture(scope="module")
 def sessions(simulated, tmp_path_factory) -> dict:
-    """faults and bidir (seed 0), the map shift J, and a permanent-jump session built from bidir."""
+    """Faults and bidir (seed 0), the map shift J, and a permanent-jump session built from bidir."""
     faults = simulated("pepper", "faults", 0)
     bidir = simulated("pepper", "bidir", 0)
     (t0, t1), = load_truth(faults).scenario["jumps"]

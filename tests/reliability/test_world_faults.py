@@ -33,13 +33,13 @@ from pathlib import Path
 import pytest
 import yaml
 
-from estimator.wire import daemon as dm
 from estimator.core.interface import Estimator
+from estimator.io.calibfile import read_calibration
 from estimator.solve.passthrough import PassThroughEstimator
-from estimator.wire.run import make_estimator
+from estimator.wire import daemon as dm
 from estimator.wire import zenoh_io as zio
 from estimator.wire.inputs import CLOCK_RESET, CLOCK_RESET_RUN
-from estimator.io.calibfile import read_calibration
+from estimator.wire.run import make_estimator
 from estimator.wire.zenoh_io import free_port
 from tests.support.daemon import Client, Scene, running_daemon
 from tests.support.processes import start_run, subprocess_env, wait_listening
@@ -51,7 +51,7 @@ TOL = 0.005  # m: the footprint of a clean, consistent stream with the true X
 
 def _stream(client: Client, scene: Scene, t0: float, n: int, clock0: float | None = None,
             prime: Callable[[float], bool] | None = None) -> list[float]:
-    """n poses (with joints) from true time t0, stamped from clock0 (default t0); their stamps.
+    """N poses (with joints) from true time t0, stamped from clock0 (default t0); their stamps.
 
     The joints lead the poses by a step (they travel on another key: no order
     between the two). ``prime(stamp)`` tells when the daemon holds the joint

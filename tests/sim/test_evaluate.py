@@ -16,12 +16,12 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from estimator import cli
-from estimator.sim import evaluate as ev
-from estimator.solve import smooth as sm
-from estimator.io.calibfile import read_calibration
 from estimator.config import Config
 from estimator.core.kinematics import RobotModel
+from estimator.io.calibfile import read_calibration
 from estimator.io.session import read_session
+from estimator.sim import evaluate as ev
+from estimator.solve import smooth as sm
 
 SWING_DURATION = 10.0
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

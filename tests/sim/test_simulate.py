@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import yaml
 
-from estimator.core import poses
 from estimator.config import Config
-from estimator.errors import ConfigError, InputError, SessionError
+from estimator.core import poses
 from estimator.core.kinematics import RobotModel
+from estimator.errors import ConfigError, InputError, SessionError
 from estimator.sim.simulate import (
     NOMINAL_MOUNT_P_DEVICE,
     NOMINAL_MOUNT_R_DEVICE,
@@ -460,7 +460,7 @@ def test_a_scenario_needing_a_joint_the_robot_lacks(tmp_path, tiny_robot_config)
 
 
 def test_faults_joint_states_are_bidirs_own_samples(simulated, bag_messages) -> None:
-    """faults is bidir of the same seed with faults injected: the joint states it keeps are bidir's, noise and all."""
+    """Faults is bidir of the same seed with faults injected: the joint states it keeps are bidir's, noise and all."""
     def joints(folder):
         out = {}
         for _, m in bag_messages(folder)["/joint_states"]:

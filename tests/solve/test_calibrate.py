@@ -17,15 +17,15 @@ import gtsam
 import numpy as np
 import pytest
 
-from estimator.solve.calibrate import calibrate, static_stretches
-from estimator.solve.pairs import select_pairs
-from estimator.core.calibration import PARAMETERS
-from estimator.io.calibfile import read_calibration
 from estimator.cli import main as cli_main
 from estimator.config import Config, ExtrinsicGuess
+from estimator.core.calibration import PARAMETERS
 from estimator.core.kinematics import RobotModel
+from estimator.io.calibfile import read_calibration
 from estimator.io.session import read_session
 from estimator.sim.simulate import load_truth
+from estimator.solve.calibrate import calibrate, static_stretches
+from estimator.solve.pairs import select_pairs
 
 
 def _load(folder: Path, guess: str = "config") -> tuple:

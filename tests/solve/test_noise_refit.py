@@ -9,9 +9,9 @@ import gtsam
 import numpy as np
 import pytest
 
-from estimator.solve.calibrate import calibrate
 from estimator.config import Config
 from estimator.io.session import read_session
+from estimator.solve.calibrate import calibrate
 
 
 def _errors(X: gtsam.Pose3, X_true: np.ndarray) -> np.ndarray:

@@ -19,17 +19,16 @@ import numpy as np
 import pytest
 import yaml
 
-from estimator.core.interface import DevicePose, Estimator, FloorSample, JointSample, OdomSample
-from estimator.solve import graph as g
-from estimator.sim.metrics import horizontal_errors
-from estimator.solve import online
+from estimator.config import Config
 from estimator.core import poses
 from estimator.core.calibration import Calibration
-from estimator.io.calibfile import read_calibration
-from estimator.config import Config
-from estimator.solve.online import OnlineEstimator, run_online
+from estimator.core.interface import DevicePose, Estimator, FloorSample, JointSample, OdomSample
 from estimator.core.samples import Samples
-
+from estimator.io.calibfile import read_calibration
+from estimator.sim.metrics import horizontal_errors
+from estimator.solve import graph as g
+from estimator.solve import online
+from estimator.solve.online import OnlineEstimator, run_online
 from tests.support.loaded import DRIFT_DURATION, Loaded, load  # noqa: E402 - shared with the other test module
 
 

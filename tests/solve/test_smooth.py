@@ -12,18 +12,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimator.solve import graph as g
-from estimator.sim.metrics import horizontal_errors
-from estimator.io import messages as msgs
-from estimator.solve import smooth as sm
-from estimator.core.kinematics import RobotModel
 from estimator.core.calibration import Calibration
-from estimator.io.calibfile import read_calibration
-from estimator.errors import ConfigError, SessionError, SlamcalError
-from estimator.solve.online import run_online
+from estimator.core.kinematics import RobotModel
 from estimator.core.samples import Samples
+from estimator.errors import ConfigError, SessionError, SlamcalError
+from estimator.io import messages as msgs
+from estimator.io.calibfile import read_calibration
+from estimator.sim.metrics import horizontal_errors
 from estimator.sim.simulate import load_truth
-
+from estimator.solve import graph as g
+from estimator.solve import smooth as sm
+from estimator.solve.online import run_online
 from tests.support.loaded import DRIFT_DURATION, Loaded, load  # noqa: E402 - shared with the other test module
 
 
@@ -98,7 +97,7 @@ def _args(session: Path, config: Path, out: Path, calibration: Path | None = Non
 
 
 def read_tum_like_evo(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """evo's file_interface.read_tum_trajectory_file: space-separated rows, '#' comments, 8 columns."""
+    """Evo's file_interface.read_tum_trajectory_file: space-separated rows, '#' comments, 8 columns."""
     with open(path) as f:
         reader = csv.reader((line for line in f if not line.startswith("#")), delimiter=" ")
         rows = [row for row in reader if row]

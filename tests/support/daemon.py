@@ -25,12 +25,12 @@ import numpy as np
 import yaml
 import zenoh
 
-from estimator.wire import daemon as dm
-from estimator.io import messages as msgs
-from estimator.core import poses
-from estimator.wire import zenoh_io as zio
 from estimator.config import Config, ZenohConfig
+from estimator.core import poses
+from estimator.io import messages as msgs
 from estimator.io.calibfile import read_calibration
+from estimator.wire import daemon as dm
+from estimator.wire import zenoh_io as zio
 from estimator.wire.run import make_estimator
 
 NO_SCOUTING = ZenohConfig(multicast_scouting=False)

@@ -9,8 +9,8 @@ import numpy as np
 
 from estimator.config import Config
 from estimator.core.samples import Samples
-from estimator.sim.metrics import horizontal_errors
 from estimator.io.session import read_session
+from estimator.sim.metrics import horizontal_errors
 from estimator.sim.simulate import load_truth
 
 DRIFT_DURATION = 180.0  # s: the drift sessions of these tests (the scenario's own is 600 s)

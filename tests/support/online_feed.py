@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 from rosbags.highlevel import AnyReader
 
-from estimator.io import messages as msgs
-from estimator.core.calibration import Calibration
 from estimator.config import Config
+from estimator.core.calibration import Calibration
 from estimator.core.interface import DevicePose, FloorSample, JointSample, OdomSample
 from estimator.core.poses import matrix_from_tq
+from estimator.io import messages as msgs
 from estimator.solve.online import OnlineEstimator
 from tests.support.loaded import truth_errors
 

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import numpy as np
 import gtsam
+import numpy as np
 
 
 def random_unit(rng: np.random.Generator) -> np.ndarray:

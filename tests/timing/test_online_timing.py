@@ -20,21 +20,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from estimator.config import Config
+from estimator.core import poses
+from estimator.core.calibration import Calibration
 from estimator.core.events import Event
 from estimator.core.interface import JointSample
-from estimator.solve.passthrough import JOINTS_STOPPED, PassThroughEstimator
-from estimator.wire.run import make_estimator
-from estimator.io import messages as msgs
-from estimator.core import poses
-from estimator.wire import zenoh_io as zio
-from estimator.wire import replay as zt
-from estimator.core.calibration import Calibration
-from estimator.io.calibfile import read_calibration
-from estimator.config import Config
 from estimator.core.kinematics import RobotModel
-from estimator.solve.online import OnlineEstimator
-from estimator.timing.online import STEP_RUN, Measurement, OnlineTiming
+from estimator.io import messages as msgs
+from estimator.io.calibfile import read_calibration
 from estimator.sim.simulate import load_truth
+from estimator.solve.online import OnlineEstimator
+from estimator.solve.passthrough import JOINTS_STOPPED, PassThroughEstimator
+from estimator.timing.online import STEP_RUN, Measurement, OnlineTiming
+from estimator.wire import replay as zt
+from estimator.wire import zenoh_io as zio
+from estimator.wire.run import make_estimator
 from tests.support.daemon import NO_SCOUTING, RawClient, running_daemon
 from tests.support.online_feed import feed_session
 from tests.support.paths import ROOT
@@ -193,7 +193,7 @@ def test_the_timing_survives_a_restart(simulated) -> None:
 
 
 def test_the_daemon_holds_poses_back_for_late_joints_and_publishes_its_timing(simulated, tmp_path) -> None:
-    """swing over Zenoh with daemon.hold_back: each pose waits for the joints of its corrected time.
+    """Swing over Zenoh with daemon.hold_back: each pose waits for the joints of its corrected time.
 
     The timing shows in status and rides on /calibration as its attachment.
     """

@@ -17,17 +17,17 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from estimator.core import poses
-from estimator.solve.calibrate import calibrate_session
-from estimator.io.calibfile import read_calibration
 from estimator.config import Config, TimeConfig
-from estimator.errors import SessionError
-from estimator.io.session import read_session, read_streams
-from estimator.sim.simulate import load_truth
+from estimator.core import poses
 from estimator.core.poses import quat_angle, quat_conj, quat_exp, quat_log, quat_mul
+from estimator.errors import SessionError
+from estimator.io.calibfile import read_calibration
+from estimator.io.session import read_session, read_streams
+from estimator.io.trajectories import import_trajectories
+from estimator.sim.simulate import load_truth
+from estimator.solve.calibrate import calibrate_session
 from estimator.timing.offline import Timing, apply_calibration_timing, estimate_timing, timing_from_calibration
 from estimator.timing.search import estimate_time_offset, refine_time_offset, refine_timing
-from estimator.io.trajectories import import_trajectories
 from tests.support.paths import REAL_DATA
 
 REAL = REAL_DATA  # shared/data/real beside the checkout

@@ -16,22 +16,22 @@ import numpy as np
 import pytest
 import yaml
 
-from estimator.wire import daemon as dm
-from estimator.solve.passthrough import PassThroughEstimator
-from estimator.core.poses import matrix_from_tq, tq_from_matrix
-from estimator.wire.run import ESTIMATORS, make_estimator
-from estimator.io import messages as msgs
+from estimator.config import Config
 from estimator.core import poses
-from estimator.wire import zenoh_io as zio
+from estimator.core.calibration import Calibration
+from estimator.core.kinematics import RobotModel
+from estimator.core.poses import matrix_from_tq, tq_from_matrix
+from estimator.errors import ConfigError
+from estimator.io import messages as msgs
+from estimator.io.bags import SessionWriter
+from estimator.io.calibfile import read_calibration, write_calibration
+from estimator.sim.simulate import load_truth
+from estimator.solve.passthrough import PassThroughEstimator
+from estimator.wire import daemon as dm
 from estimator.wire import echo as zecho
 from estimator.wire import replay as zt
-from estimator.io.bags import SessionWriter
-from estimator.core.calibration import Calibration
-from estimator.io.calibfile import read_calibration, write_calibration
-from estimator.config import Config
-from estimator.errors import ConfigError
-from estimator.core.kinematics import RobotModel
-from estimator.sim.simulate import load_truth
+from estimator.wire import zenoh_io as zio
+from estimator.wire.run import ESTIMATORS, make_estimator
 from estimator.wire.zenoh_io import free_port
 from tests.support.daemon import NO_SCOUTING, RawClient, running_daemon
 from tests.support.paths import ROOT
@@ -75,7 +75,7 @@ def device_poses(n: int, t0: float = 50.0, dt: float = 1 / 30) -> list[tuple[flo
 
 
 def write_session(path: Path, n: int = 30) -> list[tuple[float, np.ndarray, np.ndarray]]:
-    """n device poses at 30 Hz with constant joints at 60 Hz (joints first at each instant)."""
+    """N device poses at 30 Hz with constant joints at 60 Hz (joints first at each instant)."""
     items = device_poses(n)
     with SessionWriter(path) as w:
         t = items[0][0] - 0.05

@@ -16,18 +16,17 @@ import zenoh
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 
+from estimator.config import TopicsConfig
+from estimator.errors import ConfigError, SessionError
 from estimator.io import messages as msgs
-from estimator.wire import zenoh_io as zio
+from estimator.io.bags import SessionWriter, SplitBagWriter
 from estimator.wire import echo as zecho
 from estimator.wire import record as zrec
 from estimator.wire import replay as zt
-from estimator.io.bags import SessionWriter, SplitBagWriter
-from estimator.config import TopicsConfig
-from estimator.errors import ConfigError, SessionError
+from estimator.wire import zenoh_io as zio
 from tests.support.daemon import NO_SCOUTING
 from tests.support.paths import ROOT
 from tests.support.processes import subprocess_env, wait_listening
-
 
 
 @pytest.fixture
