@@ -38,7 +38,8 @@ class ProgressBar:
                 return
             filled = int(round(fraction * self.width))
             end = "\n" if fraction >= 1.0 else ""
-            self.stream.write(f"\r{stage:<12} [{'#' * filled}{'.' * (self.width - filled)}] {100 * fraction:3.0f}%{end}")
+            bar = "#" * filled + "." * (self.width - filled)
+            self.stream.write(f"\r{stage:<12} [{bar}] {100 * fraction:3.0f}%{end}")
         else:
             tenth = int(fraction * 10)
             if stage == self._stage and tenth == self._tenth:

@@ -299,7 +299,8 @@ def height_from_floor(
         R_hat: `mount_R_device` (Rot3 or 3x3).
         t_partial: (3,) translation from the motions [m], mount axes.
         null_directions: (3,) or (k, 3) unit directions in mount axes to solve along.
-        n: floor normal in `map` (3,); d: offset [m].
+        n: floor normal in `map` (3,).
+        d: floor offset [m]: the floor is `n . p + d = 0` in `map`.
         map_T_device: N device poses in `map`.
         mount_T_footprint: N kinematic footprint poses in mount (only origins used).
 

@@ -33,7 +33,7 @@ Pivot = Literal["mount", "device"]
 
 
 def _jac_wrt_footprint(R: np.ndarray, n: np.ndarray, T_n: np.ndarray) -> np.ndarray:
-    """D r / d eps for `map_T_footprint * Exp(eps)`, eps = [w; v] in footprint axes (3x6)."""
+    """The Jacobian d r / d eps for `map_T_footprint * Exp(eps)`, eps = [w; v] in footprint axes (3x6)."""
     J = np.zeros((3, 6))
     J[0, 3:] = n @ R  # p' = p + R v
     # z' = R (e3 + w x e3): dz/dw = [-R[:,1], R[:,0], 0]
@@ -151,7 +151,8 @@ def floor_factor(
         key_x: key of X.
         map_T_device: device pose in `map` at this frame.
         footprint_T_mount: kinematics at this frame.
-        n: floor normal in `map` (3,); d: offset [m].
+        n: floor normal in `map` (3,).
+        d: floor offset [m]: the floor is `n . p + d = 0` in `map`.
         noise: 3-D noise model on `[height (m); tilt (rad) x2]`.
     """
     n, d = normalize_plane(n, d)
@@ -182,7 +183,11 @@ def floor_factor_corrected(
     Args:
         key_x: key of X (Pose3).
         key_c: key of R_c (Rot3).
-        map_T_device, footprint_T_mount, n, d, noise: as in `floor_factor`.
+        map_T_device: device pose in `map` at this frame.
+        footprint_T_mount: kinematics at this frame.
+        n: floor normal in `map` (3,).
+        d: floor offset [m]: the floor is `n . p + d = 0` in `map`.
+        noise: 3-D noise model on `[height (m); tilt (rad) x2]`.
     """
     n, d = normalize_plane(n, d)
     F = as_pose3(footprint_T_mount)
@@ -230,7 +235,8 @@ def align_to_floor(
         map_T_footprint_pred: predicted footprint in `map` (Pose3 or 4x4).
         map_T_device: device pose in `map` (needed for `pivot="device"`, else may be None).
         map_T_mount: mount pose in `map`, `map_T_device * X^-1` (needed for `pivot="mount"`).
-        n: floor normal in `map` (3,); d: offset [m].
+        n: floor normal in `map` (3,).
+        d: floor offset [m]: the floor is `n . p + d = 0` in `map`.
         pivot: which origin the rotation is about, "mount" (default) or "device".
         project: project the origin onto the plane afterwards.
 
@@ -258,8 +264,11 @@ def align_to_floor_batch(
         map_T_footprint_pred: (N, 4, 4) predicted footprints in `map`.
         map_T_device: (N, 4, 4) device poses, or (N, 3) origins; None if unused.
         map_T_mount: (N, 4, 4) mount poses, or (N, 3) origins; None if unused.
-        n, d, pivot, project: as in `align_to_floor`; `n` may also be (N, 3) and
-            `d` (N,): one plane per frame.
+        n: floor normal in `map`, (3,) or (N, 3) one per frame.
+        d: floor offset [m]: the floor is `n . p + d = 0` in `map`; with an (N, 3) `n`,
+            a float for all frames or (N,) one per frame.
+        pivot: which origin the rotation is about, "mount" (default) or "device".
+        project: project the origins onto the plane afterwards.
 
     Returns:
         (N, 4, 4) adjusted `map_T_footprint`.

@@ -103,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     ratios: dict[tuple[str, str], list[tuple[float, float]]] = {}
     times: dict[tuple[str, str], list[float]] = {}
     table: dict[str, list[tuple[gtsam.Pose3, gtsam.Pose3]]] = {"bi-directional rotation": [], "horizontal movement": []}
-    print(f"{'session':<22} {'method':<11} {'t err [mm]':>11} {'r err [mrad]':>13} {'t ratio':>8} {'r ratio':>8} {'time [s]':>9}")
+    print(f"{'session':<22} {'method':<11} {'t err [mm]':>11} {'r err [mrad]':>13} {'t ratio':>8} {'r ratio':>8}"
+          f" {'time [s]':>9}")
     for robot, scenario in cases:
         for seed in range(args.runs):
             options = {} if args.duration is None else {"duration": args.duration}
@@ -119,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
             e_ours = errors(ours, X_true)
             results = {"slamcal": (ours, t_ours), **opencv_calibrations(samples)}
             if robot == "pepper":
-                table["bi-directional rotation" if scenario == "bidir" else "horizontal movement"].append((ours, X_true))
+                row = "bi-directional rotation" if scenario == "bidir" else "horizontal movement"
+                table[row].append((ours, X_true))
             for name, (X, seconds) in results.items():
                 times.setdefault((scenario, name), []).append(seconds)
                 if X is None:
@@ -135,8 +137,8 @@ def main(argv: list[str] | None = None) -> int:
           "from the floor.")
     for (scenario, name), rs in ratios.items():
         r = np.array(rs)
-        print(f"  {scenario:<6} {name:<11} translation x{np.median(r[:, 0]):9.1f}  rotation x{np.median(r[:, 1]):8.1f}  "
-              f"time {np.median(times[(scenario, name)]):.3f} s")
+        print(f"  {scenario:<6} {name:<11} translation x{np.median(r[:, 0]):9.1f}"
+              f"  rotation x{np.median(r[:, 1]):8.1f}  time {np.median(times[(scenario, name)]):.3f} s")
     print("\nTable I (Pepper; mean over runs, std of the error): x y z [m], angle [rad], axis rx ry rz")
     print(f"{'':<26}{'':<6}" + "".join(f"{h:>11}" for h in ("x", "y", "z", "angle", "rx", "ry", "rz")))
     for name, runs in table.items():

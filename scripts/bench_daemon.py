@@ -355,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--via", choices=("daemon", "estimator"), default="daemon",
                         help="(b): replay into the daemon over Zenoh, or run_online straight into the estimator")
     parser.add_argument("--rate", type=float, default=20.0, help="(b) --via daemon: replay speed [x real time]")
-    parser.add_argument("--poses", type=int, default=600, help="(a): round trips measured (after %d warm-up)" % WARMUP)
+    parser.add_argument("--poses", type=int, default=600, help=f"(a): round trips measured (after {WARMUP} warm-up)")
     parser.add_argument("--pace", type=float, default=30.0, help="(a): device poses per second (0: back to back)")
     parser.add_argument("--seed", type=int, default=0, help="simulator seed")
     parser.add_argument("--out", type=Path, default=None, help="folder for the sessions (default: a temp folder)")

@@ -132,9 +132,9 @@ class LongRunResult:
             f"memory (VmRSS): first {self.rss_first_mb:.1f} MB, start {self.rss_start_mb:.1f} MB, "
             f"end {self.rss_end_mb:.1f} MB, peak {self.rss_peak_mb:.1f} MB; growth {self.rss_growth_mb:+.1f} MB "
             f"(goal < {MEMORY_GOAL_MB:g} MB)",
-            f"keyframe updates: {self.updates}; median {self.update_ms_median:.2f} ms, p99 {self.update_ms_p99:.2f} ms, "
-            f"max {self.update_ms_max:.2f} ms (at {self.update_max_at_s:.0f} s); ratio max/median "
-            f"{self.update_ratio:.1f} (goal <= {UPDATE_RATIO_GOAL:g})",
+            f"keyframe updates: {self.updates}; median {self.update_ms_median:.2f} ms, "
+            f"p99 {self.update_ms_p99:.2f} ms, max {self.update_ms_max:.2f} ms (at {self.update_max_at_s:.0f} s); "
+            f"ratio max/median {self.update_ratio:.1f} (goal <= {UPDATE_RATIO_GOAL:g})",
             f"  the solver thread's own CPU time per update: median {self.update_cpu_ms_median:.2f} ms, max "
             f"{self.update_cpu_ms_max:.2f} ms, ratio {self.update_cpu_ratio:.1f}, the next "
             f"{self.update_cpu_ms_next / max(self.update_cpu_ms_median, 1e-9):.1f} (wall time above counts the waits "
@@ -146,7 +146,8 @@ class LongRunResult:
             f"rebuilds {self.rebuilds}, "
             f"in-daemon latency p99 up to {self.latency_ms_p99_max:.2f} ms; the daemon used "
             f"{self.daemon_cpu_s:.0f} s of CPU for {self.session_s / max(self.achieved_rate, 1e-9):.0f} s of replay "
-            f"({self.cores:.2f} cores: one free core would carry about {self.achieved_rate / max(self.cores, 1e-9):.0f}x)",
+            f"({self.cores:.2f} cores: one free core would carry about "
+            f"{self.achieved_rate / max(self.cores, 1e-9):.0f}x)",
             f"rejected: {self.rejected or 'nothing'}",
         ]
         if self.horizontal_rms_m is not None:

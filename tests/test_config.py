@@ -29,12 +29,13 @@ def test_shipped_robot_configs_load() -> None:
         assert config.robot.urdf is not None and config.robot.urdf.is_file()
 
 
+ROBOT_YAML = "robot:\n  urdf: robot.urdf\n  mount_frame: Head\n  footprint_frame: base_footprint\n"
+
+
 @pytest.mark.parametrize("text, match", [
-    ("robot:\n  urdf: robot.urdf\n  mount_frame: Head\n  footprint_frame: base_footprint\nrobto: {}\n", "unknown key 'robto'"),
-    ("robot:\n  urdf: robot.urdf\n  mount_frame: Head\n  footprint_frame: base_footprint\nnoise:\n  device_rotaton: 1\n",
-     "unknown key 'noise.device_rotaton'"),
-    ("robot:\n  urdf: robot.urdf\n  mount_frame: Head\n  footprint_frame: base_footprint\nnoise:\n  device_rotation: fast\n",
-     "'noise.device_rotation' must be a finite number"),
+    (ROBOT_YAML + "robto: {}\n", "unknown key 'robto'"),
+    (ROBOT_YAML + "noise:\n  device_rotaton: 1\n", "unknown key 'noise.device_rotaton'"),
+    (ROBOT_YAML + "noise:\n  device_rotation: fast\n", "'noise.device_rotation' must be a finite number"),
     ("robot:\n  urdf: missing.urdf\n  mount_frame: Head\n", "robot.urdf: file not found: .*missing.urdf"),
     ("robot: [1, 2\n", "not valid YAML"),
     ("floor:\n  normal: [0, 0, 0]\n  offset: 1\n", "floor.normal: a zero vector"),

@@ -101,7 +101,8 @@ class CalibrationEstimate:
     mount_frame: str
     mount_T_device: np.ndarray
     covariance_ros: np.ndarray
-    timing: dict[str, Any] | None = None  # time_offset_s, joint_latency_s, their stds, source: /calibration's attachment
+    # time_offset_s, joint_latency_s, their stds, source: /calibration's attachment
+    timing: dict[str, Any] | None = None
 
 
 @runtime_checkable
@@ -145,8 +146,11 @@ class Estimator(Protocol):
         ...
 
     def health(self) -> dict[str, Any]:
-        """Health for the status: ``state`` (ok | waiting | degraded | failed),
-        ``residuals`` (dict), ``solver_failures`` (int), anything else useful.
+        """Health for the status.
+
+        Returns:
+            ``state`` (ok | waiting | degraded | failed), ``residuals`` (dict),
+            ``solver_failures`` (int), anything else useful.
         """
         ...
 

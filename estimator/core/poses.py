@@ -176,8 +176,9 @@ def quat_slerp(q0: np.ndarray, q1: np.ndarray, frac: np.ndarray) -> np.ndarray:
     """Spherical interpolation between unit quaternions xyzw, pair by pair.
 
     Args:
-        q0, q1: (N, 4) the ends, taken as they are (no sign flip): pass
+        q0: (N, 4) the start of each arc, taken as it is (no sign flip): pass
             neighbours on one hemisphere (``quat_unwrap``) for the shorter arc.
+        q1: (N, 4) the end of each arc, likewise taken as it is.
         frac: (N,) in [0, 1]: 0 gives ``q0``, 1 gives ``q1``.
 
     Returns:

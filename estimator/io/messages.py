@@ -88,7 +88,10 @@ def _pose_values(pose: object) -> tuple[np.ndarray, np.ndarray]:
 
 def encode_pose_stamped(stamp: float, frame_id: str, translation: np.ndarray, quat_xyzw: np.ndarray) -> bytes:
     """CDR bytes of a geometry_msgs/msg/PoseStamped."""
-    msg = _T[POSE_STAMPED](header=_Header(stamp=stamp_of(stamp), frame_id=frame_id), pose=_pose_msg(translation, quat_xyzw))
+    msg = _T[POSE_STAMPED](
+        header=_Header(stamp=stamp_of(stamp), frame_id=frame_id),
+        pose=_pose_msg(translation, quat_xyzw),
+    )
     return bytes(TYPESTORE.serialize_cdr(msg, POSE_STAMPED))
 
 
@@ -130,6 +133,10 @@ def encode_pose_with_covariance(
     """CDR bytes of a geometry_msgs/msg/PoseWithCovarianceStamped.
 
     Args:
+        stamp: the header stamp [s] (rounded to the nanosecond).
+        frame_id: the header's frame, the parent the pose is given in.
+        translation: (3,) the child's origin in the parent [m].
+        quat_xyzw: (4,) the child's orientation in the parent, written as given.
         covariance_ros: (6, 6) in ROS order (x, y, z, rot x, rot y, rot z), parent axes.
     """
     msg = _T[POSE_WITH_COVARIANCE](
@@ -146,7 +153,9 @@ def deserialize(raw: bytes | memoryview, typename: str) -> object:
     """A message object from CDR bytes; any failure is a DecodeError."""
     try:
         return TYPESTORE.deserialize_cdr(bytes(raw), typename)
-    except (SerdeError, ValueError, IndexError, KeyError, TypeError, AssertionError, OverflowError, UnicodeDecodeError) as exc:
+    except (
+        SerdeError, ValueError, IndexError, KeyError, TypeError, AssertionError, OverflowError, UnicodeDecodeError,
+    ) as exc:
         raise DecodeError(f"not a valid {typename} CDR payload ({type(exc).__name__}: {str(exc)[:80]})") from None
 
 

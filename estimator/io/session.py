@@ -357,7 +357,8 @@ def _read_raw(path: Path, wanted: dict[str, str], report: InputReport) -> tuple[
     except SessionError:
         raise
     except Exception as exc:  # any failure of a foreign file format is the file's
-        raise SessionError(f"{path}: not a readable bag ({type(exc).__name__}: {' '.join(str(exc).split())[:160]})") from None
+        detail = " ".join(str(exc).split())[:160]
+        raise SessionError(f"{path}: not a readable bag ({type(exc).__name__}: {detail})") from None
     if is2:
         def deserialize(data: bytes, typename: str) -> object:
             return typestore.deserialize_cdr(data, typename)

@@ -55,7 +55,9 @@ def _parse_opencv(path: Path, prefix: str) -> tuple[np.ndarray, np.ndarray]:
     class _Loader(yaml.SafeLoader):
         pass
 
-    _Loader.add_constructor("tag:yaml.org,2002:opencv-matrix", lambda loader, node: loader.construct_mapping(node, deep=True))
+    _Loader.add_constructor(
+        "tag:yaml.org,2002:opencv-matrix", lambda loader, node: loader.construct_mapping(node, deep=True),
+    )
     try:
         text = path.read_text()
     except (FileNotFoundError, OSError, UnicodeDecodeError) as exc:
@@ -236,7 +238,9 @@ def write_tum(
         stamps: (N,) [s], strictly increasing (integer nanoseconds with ``stamps_ns``).
         T: (N, 4, 4) transforms [m].
         header: optional comment text (each line written after ``# ``).
-        stamps_ns, decimals: as for ``format_tum``.
+        stamps_ns: the stamps are integer nanoseconds, written exactly as seconds with nine decimals.
+        decimals: translations and quaternions in fixed point with this many
+            decimals; None: the shortest form that reads back to the same float.
 
     Raises:
         InputError: stamps not strictly increasing, or shapes that disagree.

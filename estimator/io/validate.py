@@ -144,6 +144,10 @@ def check_joints(
     """A JointState checked: the joints that are finite and known, by name [rad, m].
 
     Args:
+        value: the message as decoded (stamp [s], names, positions [rad, m]).
+        topic: the message's topic, for the report.
+        report: where rejections and notes are recorded.
+        config: the validation settings (as for ``check_pose``); none of them applies to joint states.
         known: the joint names the robot model has; None accepts any name.
 
     Returns:
@@ -202,7 +206,15 @@ def check_plane(
     """A floor plane [a, b, c, d] (a x + b y + c z + d = 0 in map) scaled to a unit normal.
 
     Args:
+        value: the message as decoded (``coef`` [a, b, c, d], any normal length).
+        topic: the message's topic, for the report.
+        report: where rejections are recorded.
+        config: the validation settings (as for ``check_pose``); none of them applies to planes.
         stamp: the time to report it under [s] (a Plane has no header: the log time).
+
+    Returns:
+        The plane with a unit normal (the same object when it has one already),
+        or None when it is rejected.
     """
     coef = value.coef.tolist()
     if len(coef) != 4 or not _all_finite(coef):
@@ -292,7 +304,9 @@ class StreamOrder:
         self._slack_r = 0.0
 
     def check(self, stamp: float, translation: object = None, quat_xyzw: object = None) -> Event:
-        """The verdict on the next message (an ``Event``): OK, GAP, JUMP, RETURN (kept) or DUPLICATE, OUT_OF_ORDER (drop).
+        """The verdict on the next message (an ``Event``).
+
+        OK, GAP, JUMP, RETURN (kept) or DUPLICATE, OUT_OF_ORDER (drop).
 
         Args:
             stamp: the message's header stamp [s].

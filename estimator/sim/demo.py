@@ -219,7 +219,8 @@ def run_demo(
     Args:
         out: the folder to write into (``out/bidir``, ``out/swing``).
         seed: the simulator's seed (both sessions: the same true X).
-        bidir_duration, swing_duration: session lengths [s] (None: the scenarios' own, 42 s and 40 s).
+        bidir_duration: the bidir session's length [s] (None: the scenario's own, 42 s).
+        swing_duration: the swing session's length [s] (None: the scenario's own, 40 s).
         rate: replay speed of the swing session into the daemon (1 = real time).
         calibrations: which swing runs: ``bidir`` (the demo's own calibration), ``supplied`` (1 deg, 5 mm off).
         port: the daemon's TCP port on 127.0.0.1 (0: a free one).

@@ -189,7 +189,8 @@ def trajectory_errors(
     if not np.any(ok):
         raise InputError(f"{path}: none of its {len(stamps)} stamps is a device stamp of the session")
     if not np.all(ok):
-        log.warning("%s: %d of %d poses are at no device stamp of the session: left out", path, int(np.sum(~ok)), len(ok))
+        log.warning("%s: %d of %d poses are at no device stamp of the session: left out",
+                    path, int(np.sum(~ok)), len(ok))
     err = horizontal_errors(T[ok], truth_map_T_footprint[near[ok]], floor_coef)
     return TrajectoryErrors(label, path, truth_stamps[near[ok]], err, len(stamps), len(truth_stamps))
 
@@ -356,7 +357,8 @@ def format_summary(evaluation: Evaluation) -> str:
         lines.append(f"{head:<{width}}  {'max [cm]':>8}  {'RMS [cm]':>8}  {'poses':>11}  file")
         for t in evaluation.trajectories:
             poses_text = f"{len(t.stamps)}/{t.truth_poses}"
-            lines.append(f"{'  ' + t.label:<{width}}  {100 * t.max:>8.2f}  {100 * t.rms:>8.2f}  {poses_text:>11}  {t.path}")
+            lines.append(f"{'  ' + t.label:<{width}}  {100 * t.max:>8.2f}  {100 * t.rms:>8.2f}  {poses_text:>11}"
+                         f"  {t.path}")
     c = evaluation.calibration
     if c is not None:
         lines.append(f"calibration error ({c.path} vs truth/extrinsic.yaml): translation {1e3 * c.translation:.3f} mm, "

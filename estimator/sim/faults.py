@@ -46,9 +46,12 @@ def inject_faults(device: list, joints: list, dev_t: np.ndarray, joint_true: np.
         device: device records ``[stamp ns, log ns, translation, quat_xyzw]``, changed in place
             (one duplicate appended).
         joints: joint-state records ``[stamp ns, log ns, names, values]``, changed in place.
-        dev_t: (N,) true device times [s from the start]; joint_true: true joint-state times.
-        t_end: the session's length [s]; start_ns: the first device stamp [ns].
-        normal: the floor's unit normal in map; jump_dir: the jump's direction along the floor [rad].
+        dev_t: (N,) true device times [s from the start], one per record of ``device``.
+        joint_true: (M,) true joint-state times [s from the start], one per record of ``joints``.
+        t_end: the session's length [s].
+        start_ns: the first device stamp [ns].
+        normal: the floor's unit normal in map.
+        jump_dir: the jump's direction along the floor [rad].
 
     Returns:
         The device records left (the gap dropped), the faults, the jumps' [first, last] stamps [s].

@@ -21,7 +21,8 @@ def horizontal_errors(map_T_footprint: np.ndarray, truth_map_T_footprint: np.nda
     """Footprint position errors with their component along the floor normal removed [m].
 
     Args:
-        map_T_footprint: (N, 4, 4) estimates; truth_map_T_footprint: (N, 4, 4).
+        map_T_footprint: (N, 4, 4) estimated footprint poses in map [m].
+        truth_map_T_footprint: (N, 4, 4) the true footprint poses in map, pose by pose [m].
         floor: the floor plane ``[a, b, c, d]`` in map, (4,) one for all or (N, 4)
             one per pose (only the normal is used).
     """
@@ -58,7 +59,9 @@ class CalibrationErrors:
     observability: dict[str, str]
 
 
-def calibration_errors(calibration: Calibration, true_mount_T_device: np.ndarray, path: Path | None = None) -> CalibrationErrors:
+def calibration_errors(
+    calibration: Calibration, true_mount_T_device: np.ndarray, path: Path | None = None,
+) -> CalibrationErrors:
     """The calibration error against the true X (see ``CalibrationErrors``)."""
     X = np.asarray(calibration.mount_T_device.matrix(), dtype=float)
     T = np.asarray(true_mount_T_device, dtype=float)

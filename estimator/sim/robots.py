@@ -92,7 +92,8 @@ def load_robot(robot: str, yaw_joint: str | None = None, pitch_joint: str | None
 
     Args:
         robot: a shipped robot's name, or the path of a slamcal config YAML.
-        yaw_joint, pitch_joint: the head joints to use; None: found in the URDF.
+        yaw_joint: the head yaw joint to use; None: found in the URDF.
+        pitch_joint: the head pitch joint to use; None: found in the URDF.
 
     Raises:
         ConfigError: no such robot, a bad config, or a given joint not on the footprint-mount chain.

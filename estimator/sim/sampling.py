@@ -187,4 +187,5 @@ def transform(rotvec: np.ndarray, translation: np.ndarray) -> np.ndarray:
 
 
 
-__all__ = ["SimOptions", "core_noise", "drifted_ns", "grid_ns", "perturb", "planar", "random_unit", "transform", "true_s", "written_ns"]
+__all__ = ["SimOptions", "core_noise", "drifted_ns", "grid_ns", "perturb", "planar", "random_unit", "transform",
+           "true_s", "written_ns"]

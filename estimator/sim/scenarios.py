@@ -143,7 +143,9 @@ class Timeline:
         self.segments.append(("forward_translation", self.t, t1))
         self.t = t1
 
-    def turn_while_sweeping(self, dyaw: float, base_speed: float, name: str, targets: list[float], speed: float) -> None:
+    def turn_while_sweeping(
+        self, dyaw: float, base_speed: float, name: str, targets: list[float], speed: float,
+    ) -> None:
         """Turn the base while a head joint moves through ``targets``: one mixed segment."""
         t0 = self.t
         t_base = t0 + eased_duration(dyaw, base_speed)
@@ -156,7 +158,10 @@ class Timeline:
         self.t = t1
 
     def swing(self, duration: float, waves: dict[str, tuple[float, float]], ramp: float) -> None:
-        """Swing head joints as sine waves ``{name: (amplitude, frequency)}`` (kept inside the limits) for ``duration`` s."""
+        """Swing head joints as sine waves ``{name: (amplitude, frequency)}`` for ``duration`` s.
+
+        The waves are kept inside the joint limits.
+        """
         t0, t1 = self.t, self.t + duration
         for name, (amplitude, frequency) in waves.items():
             center = self.head[name].end()

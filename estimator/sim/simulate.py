@@ -340,7 +340,10 @@ def _floor_stream(scenario: str, draws: _Draws, t_end: float, options: SimOption
 def _scenario_doc(robot: str, rob: SimRobot, scenario: str, seed: int, options: SimOptions, tl: Timeline,
                   draws: _Draws, clock: _Clock, dev_stamp: np.ndarray, faults: list[Fault],
                   jumps: list[list[float]]) -> dict[str, Any]:
-    """truth/scenario.yaml: the seed, the options as used, the frames, the true floor, clock and faults, the segments."""
+    """The contents of truth/scenario.yaml.
+
+    The seed, the options as used, the frames, the true floor, clock and faults, the segments.
+    """
     start_ns = clock.start_ns
     d = draws
     return {
@@ -365,8 +368,10 @@ def _scenario_doc(robot: str, rob: SimRobot, scenario: str, seed: int, options: 
         "clock_drift": float(options.clock_drift),  # s/s: robot clock rate minus 1
         "joints": {"reported": list(rob.reported), "yaw": rob.yaw, "pitch": rob.pitch,
                    "wheels": [w.name for w in rob.wheels]},
-        "drift": {"rotvec": [float(v) for v in d.drift_dir_rot * d.drift_rot],
-                  "translation": [float(v) for v in d.drift_dir_trans * d.drift_trans]} if scenario == "drift" else None,
+        "drift": {
+            "rotvec": [float(v) for v in d.drift_dir_rot * d.drift_rot],
+            "translation": [float(v) for v in d.drift_dir_trans * d.drift_trans],
+        } if scenario == "drift" else None,
         "faults": [f.as_dict() for f in sorted(faults, key=lambda f: (f.stamp_ns, f.kind))],
         "jumps": jumps,
         "segments": [{"kind": k, "t0": (start_ns + a * 1e9) / 1e9, "t1": (start_ns + b * 1e9) / 1e9}
@@ -496,7 +501,8 @@ def write_session(robot: str, scenario: str, seed: int, out: str | Path, options
         _move_into_place(scratch, out, force)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
-    result = SimResult(out, counts[0], counts[1], counts[2], counts[3], len(faults), (dev_stamp[-1] - dev_stamp[0]) / 1e9)
+    device_span = (dev_stamp[-1] - dev_stamp[0]) / 1e9  # s, first to last device stamp
+    result = SimResult(out, counts[0], counts[1], counts[2], counts[3], len(faults), device_span)
     log.info("wrote %s: %d device poses, %d joint states, %d odometry, %d floor, %d faults",
              out, *counts, len(faults))
     return result

@@ -287,7 +287,8 @@ def refine(samples: Samples, pairs: MotionPairs, X0: gtsam.Pose3, config: Config
     values.insert(X_KEY, X0)
     for s in range(stretches.count):
         k = int(np.flatnonzero(stretches.label == s)[0])
-        Y0 = poses.to_pose3(samples.map_T_device[k] @ poses.inverse(X0.matrix()) @ poses.inverse(samples.odom_T_mount[k]))
+        map_T_odom = samples.map_T_device[k] @ poses.inverse(X0.matrix()) @ poses.inverse(samples.odom_T_mount[k])
+        Y0 = poses.to_pose3(map_T_odom)
         values.insert(_y_key(s), Y0)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(config.calibration.max_iterations)

@@ -501,8 +501,10 @@ class FloorTerms:
 
     @classmethod
     def of(cls, plane: np.ndarray | None, noise: GraphNoise) -> FloorTerms | None:
-        """The terms of a plane [a, b, c, d]; None when it is missing, not finite or has no normal
-        (the frames the batch functions leave unaligned and unconditioned).
+        """The terms of a plane [a, b, c, d].
+
+        None when the plane is missing, not finite or has no normal (the frames
+        the batch functions leave unaligned and unconditioned).
         """
         if plane is None:
             return None

@@ -370,7 +370,8 @@ class OnlineEstimator(PassThroughEstimator):
             return False  # checked already: a change was reported then, or there was none
         self._checked_est = est
         d = poses.inverse(self._published_X) @ est.X
-        if float(poses.angle_between(np.eye(4), d)) > CHANGED_ROTATION or np.linalg.norm(d[:3, 3]) > CHANGED_TRANSLATION:
+        if (float(poses.angle_between(np.eye(4), d)) > CHANGED_ROTATION
+                or np.linalg.norm(d[:3, 3]) > CHANGED_TRANSLATION):
             self._published_X = est.X
             return True
         return False

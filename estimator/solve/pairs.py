@@ -154,7 +154,8 @@ def _planar_increments(odom_T_footprint: np.ndarray) -> np.ndarray | None:
     if odom_T_footprint is None or len(odom_T_footprint) < 2:
         return None
     R = odom_T_footprint[:, :3, :3]
-    if np.max(np.abs(R[:, 2, :2])) > 0.02 or np.max(np.abs(odom_T_footprint[:, 2, 3] - odom_T_footprint[0, 2, 3])) > 0.02:
+    climb = odom_T_footprint[:, 2, 3] - odom_T_footprint[0, 2, 3]
+    if np.max(np.abs(R[:, 2, :2])) > 0.02 or np.max(np.abs(climb)) > 0.02:
         return None  # rolls, pitches or climbs: not a planar base
     rel = np.einsum("nji,njk->nik", odom_T_footprint[:-1], odom_T_footprint[1:])  # R^T of the first * second
     rel_t = np.einsum("nji,nj->ni", R[:-1], odom_T_footprint[1:, :3, 3] - odom_T_footprint[:-1, :3, 3])
@@ -205,8 +206,8 @@ def odometry_scales(samples: Samples, pairs: MotionPairs) -> tuple[float, float]
     F = samples.footprint_T_mount
 
     def residual(scales: np.ndarray) -> np.ndarray:
-        O = _integrate(odom[0], inc, scales[0], scales[1])
-        M = O @ F
+        odom_T_footprint = _integrate(odom[0], inc, scales[0], scales[1])
+        M = odom_T_footprint @ F
         A = np.einsum("nji,njk->nik", M[pairs.i], M[pairs.j])[:, :3, :3]
         A_t = np.einsum("nji,nj->ni", M[pairs.i, :3, :3], M[pairs.j, :3, 3] - M[pairs.i, :3, 3])
         cos = np.clip((np.trace(A, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
@@ -223,8 +224,9 @@ def odometry_scales(samples: Samples, pairs: MotionPairs) -> tuple[float, float]
 def rescale_odometry(samples: Samples, distance_scale: float, turn_scale: float) -> Samples:
     """The samples with their odometry re-integrated at the given scales."""
     inc = _planar_increments(samples.odom_T_footprint)
-    O = _integrate(samples.odom_T_footprint[0], inc, distance_scale, turn_scale)
-    return dataclasses.replace(samples, odom_T_footprint=O, odom_T_mount=O @ samples.footprint_T_mount)
+    odom_T_footprint = _integrate(samples.odom_T_footprint[0], inc, distance_scale, turn_scale)
+    odom_T_mount = odom_T_footprint @ samples.footprint_T_mount
+    return dataclasses.replace(samples, odom_T_footprint=odom_T_footprint, odom_T_mount=odom_T_mount)
 
 
 __all__ = ["ANCHOR_SPACING", "KEYFRAME_SPACING", "MAX_PAIR_SPAN", "MotionPairs", "keyframes", "kf_positions",

@@ -158,7 +158,8 @@ def solve_keyframes(
     kept = 0
     for k, kf in enumerate(keyframes):
         if not kf.finite():
-            raise SessionError(f"keyframe at {kf.stamp:.3f} s holds NaN or inf (the session reader should have dropped it)")
+            raise SessionError(f"keyframe at {kf.stamp:.3f} s holds NaN or inf "
+                               "(the session reader should have dropped it)")
         key = g.x_key(k)
         part = g.keyframe_factors(None if prev is None else g.x_key(k - 1), key, prev, kf, X0, noise)
         graph.push_back(part)
@@ -213,8 +214,9 @@ def gauss_newton(
     """
     error = graph.error(values)
     error0 = error
-    it = 0
-    for it in range(1, max_iterations + 1):
+    iterations = 0
+    for _ in range(max_iterations):
+        iterations += 1
         delta = graph.linearize(values).optimize()
         scale = 1.0
         for _ in range(8):
@@ -230,7 +232,7 @@ def gauss_newton(
         values, error = trial, new_error
         if improvement <= relative_tol * max(error, 1e-12):
             break
-    return values, it, float(error0), float(error)
+    return values, iterations, float(error0), float(error)
 
 
 def _scaled(delta: gtsam.VectorValues, scale: float) -> gtsam.VectorValues:

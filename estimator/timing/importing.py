@@ -19,7 +19,9 @@ from estimator.io.trajectories import FORMATS, import_trajectories, read_rows
 from estimator.timing.search import OffsetEstimate, estimate_time_offset
 
 
-def estimate_import_offset(mount: str | Path, device: str | Path, fmt: str, max_offset: float = 7200.0) -> OffsetEstimate:
+def estimate_import_offset(
+    mount: str | Path, device: str | Path, fmt: str, max_offset: float = 7200.0,
+) -> OffsetEstimate:
     """The clock offset (device minus mount clock) between two trajectory files, from their rotations.
 
     Returns:

@@ -102,7 +102,8 @@ class Timing(CalibrationTiming):
         line = (f"time offset (device - robot clock): {self.time_offset:+.4f} s{pm(self.time_offset_std)}"
                 f" ({self.time_offset_source})")
         if self.joint_latency_source != "none":
-            line += f"; joint latency: {self.joint_latency:+.4f} s{pm(self.joint_latency_std)} ({self.joint_latency_source})"
+            line += (f"; joint latency: {self.joint_latency:+.4f} s{pm(self.joint_latency_std)}"
+                     f" ({self.joint_latency_source})")
         corr = self.details.get("correlation")
         if corr is not None:
             line += f"; rotation-speed correlation {corr:.2f}"

@@ -518,7 +518,8 @@ def search_offset(device: RotationTrack, robot: RobotSide, time_cfg: TimeConfig,
     candidates = coarse_offsets(device, robot, time_cfg.max_offset)
     pairs = _device_pairs(device)
     if len(pairs.a) < 20:
-        return OffsetEstimate(time_cfg.offset, None, False, reason="too little rotation in the device motion"), None, None
+        too_little = OffsetEstimate(time_cfg.offset, None, False, reason="too little rotation in the device motion")
+        return too_little, None, None
     problem = PairProblem(device, robot, pairs)
     best_corr = candidates[0][1] if candidates else float("nan")
     tried = [(s, c) for s, c in candidates if c >= time_cfg.min_correlation]
@@ -542,7 +543,8 @@ def search_offset(device: RotationTrack, robot: RobotSide, time_cfg: TimeConfig,
     if not (candidates and best_corr >= time_cfg.min_correlation) and abs(shift - prior_shift) > 0.05:
         reason = f"rotation speeds do not correlate (best {best_corr:.2f} < {time_cfg.min_correlation})"
     elif std is None or std > time_cfg.max_std:
-        reason = f"the motion does not fix the offset (std {std if std is not None else float('inf'):.3f} s > {time_cfg.max_std} s)"
+        std_shown = std if std is not None else float("inf")
+        reason = f"the motion does not fix the offset (std {std_shown:.3f} s > {time_cfg.max_std} s)"
     accepted = not reason
     est = OffsetEstimate(shift if accepted else prior_shift, std, accepted, best_corr, fit.median, reason,
                          tuple(candidates))
@@ -555,8 +557,10 @@ def estimate_time_offset(device_stamps: np.ndarray, device_quat_xyzw: np.ndarray
     """The clock offset between two rigidly attached rotating bodies, without a guess.
 
     Args:
-        device_stamps: (N,) device-clock stamps [s]; device_quat_xyzw: (N, 4) map_R_device.
-        robot_stamps: (M,) robot-clock stamps [s]; robot_quat_xyzw: (M, 4) odom_R_mount.
+        device_stamps: (N,) device-clock stamps [s].
+        device_quat_xyzw: (N, 4) map_R_device at ``device_stamps``.
+        robot_stamps: (M,) robot-clock stamps [s].
+        robot_quat_xyzw: (M, 4) odom_R_mount at ``robot_stamps``.
         time: search range and acceptance thresholds (``TimeConfig`` defaults when None);
             its ``offset`` is kept when the motion cannot tell.
         max_gap: [s] no interpolation across a longer silence.
@@ -600,7 +604,8 @@ def refine_timing(device_stamps: np.ndarray, device_quat_xyzw: np.ndarray,
     ``time_offset - joint_latency``).
 
     Args:
-        device_stamps, device_quat_xyzw: (N,), (N, 4) map_R_device on the device clock.
+        device_stamps: (N,) device-clock stamps [s].
+        device_quat_xyzw: (N, 4) map_R_device at ``device_stamps``.
         robot_tracks: [(stamps (M,), quat_xyzw (M, 4)), ...] on the robot clock.
         shifts: starting shifts [s], one per track.
         separate: refine each track's shift on its own (they must all turn); else one common shift.

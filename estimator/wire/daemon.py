@@ -146,7 +146,9 @@ class Daemon:
             self.keys.footprint_pose, encoding=zio.cdr_encoding(msgs.POSE_WITH_COVARIANCE),
             congestion_control=zenoh.CongestionControl.BLOCK, express=True,
         )
-        self.calibration_pub = zio.LatchedPublisher(z, self.keys.calibration, zio.cdr_encoding(msgs.POSE_WITH_COVARIANCE))
+        self.calibration_pub = zio.LatchedPublisher(
+            z, self.keys.calibration, zio.cdr_encoding(msgs.POSE_WITH_COVARIANCE),
+        )
         self.status_pub = z.declare_publisher(self.keys.status, encoding=zio.JSON_ENCODING)
         for kind in zio.INPUT_KEYS:
             self.subscribers.append(z.declare_subscriber(self.keys.key(kind), self._callback(kind)))
@@ -337,7 +339,8 @@ class Daemon:
                 raise ValueError("X or its covariance not finite")  # the status' last_error: keep the words
             t, q = poses.to_tq(mount_T_device)
             payload = msgs.encode_pose_with_covariance(cal.stamp, cal.mount_frame, t, q, cov)
-            attachment = None if cal.timing is None else json.dumps(to_plain(cal.timing, nonfinite_as_none=True)).encode()
+            attachment = (None if cal.timing is None
+                          else json.dumps(to_plain(cal.timing, nonfinite_as_none=True)).encode())
         except Exception as exc:  # noqa: BLE001
             self.counts.count_estimator_error("calibration", f"calibration: bad answer: {exc}")
             return
@@ -457,7 +460,8 @@ def run_daemon(
         config: the slamcal config (robot, daemon, zenoh, validation, noise).
         estimator: the estimator to drive (``wire.run.make_estimator`` builds one by name).
         prefix: key prefix (default ``config.daemon.prefix``).
-        connect, listen: Zenoh endpoints added to the config's.
+        connect: Zenoh endpoints to connect to, added to the config's (unused with ``zsession``).
+        listen: Zenoh endpoints to listen on, added to the config's (unused with ``zsession``).
         state_file: where the state is saved and restored (default
             ``default_state_file``); pass ``""`` for no state file.
         stop_event: set it to stop (the state is saved first).

@@ -107,17 +107,23 @@ def echo(
     advanced subscriber with history).
 
     Args:
+        zsession: an open Zenoh session to subscribe on (not closed here).
         key: relative to the prefix (``footprint/pose``), or a full key under it;
             wildcards allowed (then each line starts with the relative key).
+        keys: the prefix ``key`` is relative to.
+        sink: called with each formatted line.
         count: stop after this many messages (0: no limit).
         timeout: stop after this long [s] (None: no limit).
+        stop: set it to stop early (None: only ``count`` and ``timeout`` stop).
+        ready: set once subscribed.
     """
     key = key.strip("/")
     full = key if key == keys.prefix or key.startswith(keys.prefix + "/") else keys.key(key)
     try:
         zenoh.KeyExpr(full)
     except zenoh.ZError as exc:
-        raise ConfigError(f"key {full!r}: not a valid Zenoh key expression: {' '.join(str(exc).split())[:100]}") from None
+        detail = " ".join(str(exc).split())[:100]
+        raise ConfigError(f"key {full!r}: not a valid Zenoh key expression: {detail}") from None
     wildcard = "*" in full
     stop = stop or threading.Event()
     lines: queue.SimpleQueue[tuple[str, bytes, str]] = queue.SimpleQueue()

@@ -158,7 +158,13 @@ def record(
     """Record ``<prefix>/**`` to a rosbag2 MCAP session until ``stop`` or ``duration``.
 
     Args:
+        zsession: an open Zenoh session (not closed here).
+        out: the session folder to create.
+        keys: the prefix (``<prefix>/**`` is recorded).
+        topics: the config's topic names (the inputs are written under them); None: the defaults.
         duration: seconds to record; None = until ``stop`` is set.
+        stop: set it to end the recording (None: only ``duration`` ends it).
+        split_every: seconds per storage file (see ``io.bags.SplitBagWriter``).
         ready: set once subscribed.
     """
     stop = stop or threading.Event()

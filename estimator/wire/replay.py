@@ -75,6 +75,7 @@ def replay(
         wait_subscribers: wait up to this long [s] until every publisher has a
             subscriber before starting.
         stop: set to end early.
+        progress_period: log progress (messages sent, session time reached) at most this often [s].
 
     Raises:
         SessionError: the session cannot be read.
@@ -93,7 +94,8 @@ def replay(
     publishers: dict[str, zenoh.Publisher] = {}
     try:
         conns = []
-        routes: dict[tuple[str, str], tuple[Any, zenoh.Encoding | None, str]] = {}  # (topic, type) -> (publisher, encoding, key)
+        # (topic, type) -> (publisher, encoding, key)
+        routes: dict[tuple[str, str], tuple[Any, zenoh.Encoding | None, str]] = {}
         for conn in reader.connections:
             relative = zio.topic_to_relative(conn.topic, topics)
             wanted = (only_set is None or conn.topic in only_set) and (

@@ -29,9 +29,8 @@ def make_estimator(kind: str, config: Config, calibration: Calibration | None) -
     if kind == "pass-through":
         return PassThroughEstimator(config, calibration)
     if kind == "online":
-        from estimator.solve.online import (
-            OnlineEstimator,  # the solver stack loads only when asked for (lazy, same layer)
-        )
+        # The solver stack loads only when asked for (lazy, same layer).
+        from estimator.solve.online import OnlineEstimator
 
         return OnlineEstimator(config, calibration)
     raise ConfigError(f"--estimator: unknown estimator '{kind}' (known: {', '.join(ESTIMATORS)})")
@@ -40,8 +39,10 @@ def make_estimator(kind: str, config: Config, calibration: Calibration | None) -
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``slamcal run``."""
     add_common_arguments(parser)
-    parser.add_argument("--calibration", type=Path, help="calib.yaml (default: the state file's X, else extrinsic_guess)")
-    parser.add_argument("--state-file", type=Path, help="state file (default: daemon.state_file, else <prefix>.state.yaml)")
+    parser.add_argument("--calibration", type=Path,
+                        help="calib.yaml (default: the state file's X, else extrinsic_guess)")
+    parser.add_argument("--state-file", type=Path,
+                        help="state file (default: daemon.state_file, else <prefix>.state.yaml)")
     parser.add_argument("--estimator", choices=ESTIMATORS, default="online",
                         help="pass-through: the uncorrected footprint with a fixed X; online: iSAM2 with drift "
                              "(default online)")

@@ -257,7 +257,8 @@ def open_session(
         return zenoh.open(conf)
     except zenoh.ZError as exc:
         eps = ", ".join([*(config.connect if config else ()), *connect, *(config.listen if config else ()), *listen])
-        raise ConfigError(f"cannot open a Zenoh session ({eps or 'no endpoints'}): {' '.join(str(exc).split())[:200]}") from None
+        detail = " ".join(str(exc).split())[:200]
+        raise ConfigError(f"cannot open a Zenoh session ({eps or 'no endpoints'}): {detail}") from None
 
 
 def free_port(host: str = "127.0.0.1") -> int:

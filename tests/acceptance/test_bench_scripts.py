@@ -29,7 +29,8 @@ def load(name: str):
 @pytest.mark.parametrize("name", sorted(p.stem for p in SCRIPTS.glob("bench_*.py")))
 def test_bench_script_runs_small_and_prints_its_ratio(name, tmp_path, capsys):
     if name not in SMALL:
-        pytest.fail(f"scripts/{name}.py: no small arguments known: add them to SMALL in tests/acceptance/test_bench_scripts.py")
+        pytest.fail(f"scripts/{name}.py: no small arguments known: "
+                    "add them to SMALL in tests/acceptance/test_bench_scripts.py")
     argv, expected = SMALL[name]
     module = load(name)
     assert module.main([*argv, "--out", str(tmp_path)]) in (0, None)

@@ -48,7 +48,8 @@ def test_quick_demo_runs_end_to_end_and_prints_its_table(tmp_path):
         assert step in out, step
     m = re.search(r"translation error (\d+\.\d+) mm, rotation error (\d+\.\d+) mrad", out)
     assert m, out
-    assert float(m.group(1)) < 1.0 and float(m.group(2)) < 0.5  # issue 3's bidir bounds: 1 mm, 0.3 mrad (+ short session)
+    # Issue 3's bidir bounds: 1 mm, 0.3 mrad (+ short session).
+    assert float(m.group(1)) < 1.0 and float(m.group(2)) < 0.5
     table = rows(out)
     assert set(table) == {(c, f) for c in ("bidir", "supplied") for f in ("uncorrected", "daemon", "smoothing")}, out
     for (cal, kind), (mx, rms, answered, poses) in table.items():

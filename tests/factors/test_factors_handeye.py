@@ -73,8 +73,8 @@ def test_two_key_factor_value_and_jacobian(rng):
 
 
 def test_motion_noise_identity_motion():
-    I = gtsam.Pose3()
-    s = motion_noise(I, I, 0.01, 0.02, 0.03, 0.04, I)
+    identity = gtsam.Pose3()
+    s = motion_noise(identity, identity, 0.01, 0.02, 0.03, 0.04, identity)
     expected = np.sqrt(2.0 * np.array([0.01**2 + 0.03**2] * 3 + [0.02**2 + 0.04**2] * 3))
     np.testing.assert_allclose(s, expected, rtol=1e-12)
 

@@ -98,7 +98,8 @@ SMALL = (
        ("joints", "/joint_states", 3.0, ["yaw"], [0.5])]
     + [("odom", "/odom", 0.5, np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0])),
        ("odom", "/odom", 3.5, np.array([3.0, 0.0, 0.0]), Rotation.from_rotvec([0, 0, 0.6]).as_quat())]
-    + [("plane", "/floor", 1.1, np.array([0.0, 0.0, 2.0, 0.0])), ("plane", "/floor", 2.0, np.array([0.0, 0.0, 1.0, -0.1]))]
+    + [("plane", "/floor", 1.1, np.array([0.0, 0.0, 2.0, 0.0])),
+       ("plane", "/floor", 2.0, np.array([0.0, 0.0, 1.0, -0.1]))]
 )
 TYPES = {"pose": msgs.POSE_STAMPED, "joints": msgs.JOINT_STATE, "odom": msgs.ODOMETRY, "plane": msgs.PLANE}
 
@@ -121,7 +122,8 @@ def ros1(item) -> bytes:
     T = ROS1.types
     kind, _, stamp, *rest = item
     ns = int(round(stamp * 1e9))
-    header = T["std_msgs/msg/Header"](seq=0, stamp=T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9),
+    stamp_msg = T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9)
+    header = T["std_msgs/msg/Header"](seq=0, stamp=stamp_msg,
                                       frame_id=rest[0] if kind == "pose" else "odom" if kind == "odom" else "")
 
     def pose(t, q):
@@ -252,7 +254,8 @@ def test_wrong_type_and_malformed_counted_at_log_time(tmp_path, hand_config, sto
         ("raw", "/device/pose", 1.3, msgs.JOINT_STATE, msgs.encode_joint_state(1.3, ["yaw"], np.zeros(1))),
         ("raw", "/device/pose", 1.4, msgs.POSE_STAMPED, b"\x00\x01\x00\x00garbage"),
         ("raw", "/joint_states", 1.6, msgs.JOINT_STATE, b"\x00\x01"),
-        ("raw", "/odom", 1.7, msgs.POSE_STAMPED, msgs.encode_pose_stamped(1.7, "odom", np.zeros(3), np.array([0, 0, 0, 1.0]))),
+        ("raw", "/odom", 1.7, msgs.POSE_STAMPED,
+         msgs.encode_pose_stamped(1.7, "odom", np.zeros(3), np.array([0, 0, 0, 1.0]))),
     ]
     samples = read_session(write_bag(tmp_path / "s", storage, items), hand_config)
     r = samples.report

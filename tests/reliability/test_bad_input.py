@@ -61,7 +61,7 @@ FAULT_REASONS = {  # scenario fault kind -> (reason offline, reason in the daemo
 
 @pytest.fixture(scope="module")
 def pair(simulated) -> dict:
-    """Faults and bidir of the same seed, each calibrated and smoothed offline."""
+    """The faults and bidir sessions of the same seed, each calibrated and smoothed offline."""
     out = {}
     for name in ("faults", "bidir"):
         folder = simulated("pepper", name, 0)

@@ -132,7 +132,7 @@ def test_fuzzed_messages_in_a_session_file_are_counted_not_fatal(simulated, tmp_
     t0, t1 = items[0][2], items[-1][2]
     joints = list(RobotModel(config.robot).joint_names)
     per_topic = 2500
-    for topic, key in (("/device/pose", zio.DEVICE_POSE), ("/joint_states", zio.JOINT_STATES), ("/floor", zio.FLOOR)):
+    for topic, _ in (("/device/pose", zio.DEVICE_POSE), ("/joint_states", zio.JOINT_STATES), ("/floor", zio.FLOOR)):
         seeds = [raw for tp, _, _, raw in items if tp == topic][:64]
         others = valid_payloads(zio.ODOM, rng, joints, 2)
         msgtype = next(ty for tp, ty, _, _ in items if tp == topic)

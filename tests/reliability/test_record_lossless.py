@@ -68,8 +68,9 @@ def test_everything_published_while_recording_is_in_the_file(simulated, tmp_path
         th.start()
         assert ready.wait(5)
         client = Client(run.endpoint, keys, session=zio.open_session(NO_SCOUTING, connect=[run.endpoint, rec_ep]))
-        extra = client.session.declare_publisher(keys.key("notes/json"), congestion_control=zenoh.CongestionControl.BLOCK)
-        odd = client.session.declare_publisher(keys.key("mystery/blob"), congestion_control=zenoh.CongestionControl.BLOCK)
+        block = zenoh.CongestionControl.BLOCK
+        extra = client.session.declare_publisher(keys.key("notes/json"), congestion_control=block)
+        odd = client.session.declare_publisher(keys.key("mystery/blob"), congestion_control=block)
         try:
             deadline = time.monotonic() + 5
             while not (extra.matching_status.matching and odd.matching_status.matching):
@@ -103,7 +104,8 @@ def test_everything_published_while_recording_is_in_the_file(simulated, tmp_path
     # Every output the daemon published while the recording ran.
     assert rec.counts["footprint/pose"] == report.outputs["footprint/pose"] == len(got["/footprint/pose"])
     assert rec.counts["notes/json"] == 200 and len(got["/notes/json"]) == 200
-    assert [json.loads(msgs.TYPESTORE.deserialize_cdr(r, zrec.STRING).data)["i"] for r in got["/notes/json"]] == list(range(200))
+    notes = [json.loads(msgs.TYPESTORE.deserialize_cdr(r, zrec.STRING).data) for r in got["/notes/json"]]
+    assert [note["i"] for note in notes] == list(range(200))
     assert rec.skipped == {"mystery/blob": 200}
     assert rec.counts["status"] >= 1 and rec.counts["calibration"] >= 1
     total = sum(rec.counts.values())
@@ -176,7 +178,8 @@ def test_a_killed_recording_is_readable_up_to_its_last_split(tmp_path, how):
             proc.kill()
             proc.communicate()
     got = _read(out)  # readable, whatever happened
-    seqs = [int(msgs.seconds_of(msgs.deserialize(r, msgs.POSE_STAMPED).header.stamp)) for r in got.get("/device/pose", [])]
+    seqs = [int(msgs.seconds_of(msgs.deserialize(r, msgs.POSE_STAMPED).header.stamp))
+            for r in got.get("/device/pose", [])]
     meta = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert meta["message_count"] == len(seqs)
     assert seqs == list(range(len(seqs)))  # an unbroken prefix, in order

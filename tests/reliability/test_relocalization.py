@@ -62,7 +62,7 @@ def _device_poses(folder: Path) -> dict[float, np.ndarray]:
 
 @pytest.fixture(scope="module")
 def sessions(simulated, tmp_path_factory) -> dict:
-    """Faults and bidir (seed 0), the map shift J, and a permanent-jump session built from bidir."""
+    """The faults and bidir sessions (seed 0), the map shift J, and a permanent-jump session built from bidir."""
     faults = simulated("pepper", "faults", 0)
     bidir = simulated("pepper", "bidir", 0)
     (t0, t1), = load_truth(faults).scenario["jumps"]

@@ -51,7 +51,7 @@ TOL = 0.005  # m: the footprint of a clean, consistent stream with the true X
 
 def _stream(client: Client, scene: Scene, t0: float, n: int, clock0: float | None = None,
             prime: Callable[[float], bool] | None = None) -> list[float]:
-    """N poses (with joints) from true time t0, stamped from clock0 (default t0); their stamps.
+    """Stream ``n`` poses (with joints) from true time t0, stamped from clock0 (default t0); their stamps.
 
     The joints lead the poses by a step (they travel on another key: no order
     between the two). ``prime(stamp)`` tells when the daemon holds the joint

@@ -298,8 +298,9 @@ def test_rover_wheels_roll_with_the_base(simulated, bag_messages):
     out = simulated("rover", "rover", 1, duration=SHORT["rover"], **EXACT)
     by_topic = bag_messages(out)
     first, last = by_topic["/joint_states"][0][1], by_topic["/joint_states"][-1][1]
-    left = dict(zip(last.name, last.position))["wheel_left_joint"] - dict(zip(first.name, first.position))["wheel_left_joint"]
-    right = dict(zip(last.name, last.position))["wheel_right_joint"] - dict(zip(first.name, first.position))["wheel_right_joint"]
+    first_position, last_position = dict(zip(first.name, first.position)), dict(zip(last.name, last.position))
+    left = last_position["wheel_left_joint"] - first_position["wheel_left_joint"]
+    right = last_position["wheel_right_joint"] - first_position["wheel_right_joint"]
     # 7 m driven and one full turn: (l + r) r / 2 = path, (r - l) r / (2 * 0.22) = 2 pi.
     assert abs((left + right) * 0.10 / 2 - 7.0) < 1e-9
     assert abs((right - left) * 0.10 / 0.44 - 2 * math.pi) < 1e-9
@@ -417,7 +418,8 @@ def test_cli_writes_a_session_and_refuses_to_overwrite(tmp_path, capsys):
     assert "136 device poses" in capsys.readouterr().out
     doc = load_truth(out).scenario
     options = doc["options"]
-    assert (options["noise"], options["lag"], options["clock_offset"], options["device_rate"]) == (False, 0.05, -0.2, 15.0)
+    used = (options["noise"], options["lag"], options["clock_offset"], options["device_rate"])
+    assert used == (False, 0.05, -0.2, 15.0)
     before = (out / "truth" / "footprint.tum").read_bytes()
     with pytest.raises(SessionError, match="exists already"):
         main(parse(argv))
@@ -460,7 +462,10 @@ def test_a_scenario_needing_a_joint_the_robot_lacks(tmp_path, tiny_robot_config)
 
 
 def test_faults_joint_states_are_bidirs_own_samples(simulated, bag_messages) -> None:
-    """Faults is bidir of the same seed with faults injected: the joint states it keeps are bidir's, noise and all."""
+    """The faults session is bidir of the same seed with faults injected.
+
+    The joint states it keeps are bidir's, noise and all.
+    """
     def joints(folder):
         out = {}
         for _, m in bag_messages(folder)["/joint_states"]:

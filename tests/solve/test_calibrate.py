@@ -81,7 +81,8 @@ def test_rover_without_floor_exits_3_and_names_tz(simulated, tmp_path: Path, cap
     config_path = tmp_path / "config.yaml"
     text = (folder / "config.yaml").read_text()
     # No guess either: nothing but motion, so tz must come out undetermined.
-    config_path.write_text(text.split("extrinsic_guess:")[0].replace("urdf: robot.urdf", f"urdf: {folder / 'robot.urdf'}"))
+    without_guess = text.split("extrinsic_guess:")[0]
+    config_path.write_text(without_guess.replace("urdf: robot.urdf", f"urdf: {folder / 'robot.urdf'}"))
     out = tmp_path / "calib.yaml"
     status = cli_main(["calibrate", str(folder / "session"), "--config", str(config_path), "--out", str(out)])
     assert status == 3
@@ -167,7 +168,8 @@ def test_a_gap_costs_its_samples_and_nothing_more(simulated) -> None:
     kept = samples.select(np.abs(samples.stamps - t_gap - 0.5) > 0.5)
     after = (kept.stamps > t_gap).astype(int)
     gap = dataclasses.replace(kept, segment=after, map_segment=np.zeros(len(kept), dtype=int))
-    whole = dataclasses.replace(kept, segment=np.zeros(len(kept), dtype=int), map_segment=np.zeros(len(kept), dtype=int))
+    whole = dataclasses.replace(kept, segment=np.zeros(len(kept), dtype=int),
+                                map_segment=np.zeros(len(kept), dtype=int))
     split = dataclasses.replace(kept, segment=after, map_segment=after)
 
     stretches = static_stretches(gap, config.calibration.min_rotation)

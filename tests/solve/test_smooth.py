@@ -97,7 +97,10 @@ def _args(session: Path, config: Path, out: Path, calibration: Path | None = Non
 
 
 def read_tum_like_evo(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Evo's file_interface.read_tum_trajectory_file: space-separated rows, '#' comments, 8 columns."""
+    """Read a TUM file as evo's file_interface.read_tum_trajectory_file does.
+
+    Space-separated rows, '#' comments, 8 columns.
+    """
     with open(path) as f:
         reader = csv.reader((line for line in f if not line.startswith("#")), delimiter=" ")
         rows = [row for row in reader if row]

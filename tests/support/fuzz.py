@@ -11,7 +11,7 @@ from estimator.wire import zenoh_io as zio
 def valid_payloads(kind: str, rng: np.random.Generator, joints: list[str], n: int = 8) -> list[bytes]:
     """A few valid CDR messages of the key's type (the seeds the mutations start from)."""
     out = []
-    for i in range(n):
+    for _ in range(n):
         stamp = float(rng.uniform(0, 2e5))
         t = rng.normal(size=3)
         q = rng.normal(size=4)
@@ -71,7 +71,8 @@ def mutate(seed: bytes, rng: np.random.Generator, others: list[bytes]) -> tuple[
         return "float", bytes(b)
     if kind == 5:
         i = int(rng.integers(0, len(b) + 1))
-        return "insert", bytes(b[:i] + rng.integers(0, 256, size=int(rng.integers(1, 9)), dtype=np.uint8).tobytes() + b[i:])
+        inserted = rng.integers(0, 256, size=int(rng.integers(1, 9)), dtype=np.uint8).tobytes()
+        return "insert", bytes(b[:i] + inserted + b[i:])
     if kind == 6:
         i = int(rng.integers(0, len(b)))
         return "delete", bytes(b[:i] + b[i + int(rng.integers(1, 9)):])

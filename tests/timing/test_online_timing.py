@@ -193,7 +193,7 @@ def test_the_timing_survives_a_restart(simulated) -> None:
 
 
 def test_the_daemon_holds_poses_back_for_late_joints_and_publishes_its_timing(simulated, tmp_path) -> None:
-    """Swing over Zenoh with daemon.hold_back: each pose waits for the joints of its corrected time.
+    """The swing session over Zenoh with daemon.hold_back: each pose waits for the joints of its corrected time.
 
     The timing shows in status and rides on /calibration as its attachment.
     """
@@ -208,8 +208,12 @@ def test_the_daemon_holds_poses_back_for_late_joints_and_publishes_its_timing(si
         with running_daemon(config, tmp_path / f"h{hold}", estimator=estimator) as (endpoint, keys, _):
             client = RawClient(endpoint, keys)
             attachments: queue.SimpleQueue = queue.SimpleQueue()
-            sub = client.session.declare_subscriber(keys.calibration, lambda s: attachments.put(
-                None if s.attachment is None else json.loads(s.attachment.to_bytes())))
+            # Bound, not looked up: a late sample of this round must not land in the next round's queue.
+            sub = client.session.declare_subscriber(
+                keys.calibration,
+                lambda s, attachments=attachments: attachments.put(
+                    None if s.attachment is None else json.loads(s.attachment.to_bytes())),
+            )
             try:
                 result = zt.replay(folder / "session", keys, 4.0, client.session, wait_subscribers=5.0)
                 answers = [client.footprint(timeout=10.0)[1] for _ in range(result.counts["device/pose"])]
@@ -274,7 +278,10 @@ def test_bad_timing_settings_are_one_line_errors(simulated, tmp_path, capsys) ->
 
 
 def test_refinements_go_on_after_the_clocks_restart(simulated) -> None:
-    """The session replayed again into the same estimator, its first messages marked clock_reset (as the daemon does)."""
+    """The session replayed again into the same estimator.
+
+    Its first messages are marked clock_reset, as the daemon does.
+    """
     folder = simulated("pepper", "swing", 0)
     config = _config(folder)
     cal = _with_timing(read_calibration(folder / "calibration_supplied.yaml"), 0.0, 0.15, std=0.002)

@@ -70,12 +70,13 @@ def device_poses(n: int, t0: float = 50.0, dt: float = 1 / 30) -> list[tuple[flo
     out = []
     for i in range(n):
         yaw = 0.01 * i
-        out.append((t0 + i * dt, np.array([0.02 * i, 0.01 * i, 1.2]), np.array([0, 0, np.sin(yaw / 2), np.cos(yaw / 2)])))
+        quat_xyzw = np.array([0, 0, np.sin(yaw / 2), np.cos(yaw / 2)])
+        out.append((t0 + i * dt, np.array([0.02 * i, 0.01 * i, 1.2]), quat_xyzw))
     return out
 
 
 def write_session(path: Path, n: int = 30) -> list[tuple[float, np.ndarray, np.ndarray]]:
-    """N device poses at 30 Hz with constant joints at 60 Hz (joints first at each instant)."""
+    """Write ``n`` device poses at 30 Hz with constant joints at 60 Hz (joints first at each instant)."""
     items = device_poses(n)
     with SessionWriter(path) as w:
         t = items[0][0] - 0.05
@@ -244,7 +245,8 @@ def test_a_restarted_clock_starts_a_fresh_stream(config, tmp_path):
         try:
             answered = []
             for stamp in (100.0, 100.1, 100.05, 3.0, 3.1):
-                client.put(zio.DEVICE_POSE, msgs.encode_pose_stamped(stamp, "map", np.zeros(3), np.array([0, 0, 0, 1.0])))
+                payload = msgs.encode_pose_stamped(stamp, "map", np.zeros(3), np.array([0, 0, 0, 1.0]))
+                client.put(zio.DEVICE_POSE, payload)
             for _ in range(4):
                 answered.append(msgs.seconds_of(client.footprint()[1].header.stamp))
             status = client.status_where(lambda s: s["inputs"]["device/pose"]["received"] == 5)

@@ -361,7 +361,9 @@ def test_echo_gets_the_latched_calibration_at_once(peers):
     keys = zio.Keys("slamcal")
     pub = zio.LatchedPublisher(a, keys.calibration, zio.cdr_encoding(msgs.POSE_WITH_COVARIANCE))
     cov = np.diag([1e-6, 4e-6, 9e-6, 1e-8, 4e-8, 9e-8])
-    pub.put(msgs.encode_pose_with_covariance(3.0, "Head", np.array([0.09, 0.0, 0.1]), np.array([0.5, -0.5, -0.5, 0.5]), cov))
+    pub.put(msgs.encode_pose_with_covariance(
+        3.0, "Head", np.array([0.09, 0.0, 0.1]), np.array([0.5, -0.5, -0.5, 0.5]), cov,
+    ))
     try:
         lines: list[str] = []
         n = zecho.echo(b, "calibration", keys, lines.append, count=1, timeout=5.0)
