@@ -31,12 +31,12 @@ import gtsam
 import numpy as np
 
 import factors
-from estimator.core import poses
-from estimator.core.calibration import Calibration, PARAMETERS, covariance_in_mount_axes
-from estimator.io.calibfile import write_calibration
 from estimator.config import Config
-from estimator.errors import CalibrationError, UndeterminedError
+from estimator.core import poses
+from estimator.core.calibration import PARAMETERS, Calibration, covariance_in_mount_axes
 from estimator.core.samples import Samples
+from estimator.errors import CalibrationError, UndeterminedError
+from estimator.io.calibfile import write_calibration
 from estimator.solve.pairs import MotionPairs, keyframes, odometry_scales, rescale_odometry, select_pairs
 from factors.world import world_error, world_factor
 
@@ -287,7 +287,8 @@ def refine(samples: Samples, pairs: MotionPairs, X0: gtsam.Pose3, config: Config
     values.insert(X_KEY, X0)
     for s in range(stretches.count):
         k = int(np.flatnonzero(stretches.label == s)[0])
-        Y0 = poses.to_pose3(samples.map_T_device[k] @ poses.inverse(X0.matrix()) @ poses.inverse(samples.odom_T_mount[k]))
+        map_T_odom = samples.map_T_device[k] @ poses.inverse(X0.matrix()) @ poses.inverse(samples.odom_T_mount[k])
+        Y0 = poses.to_pose3(map_T_odom)
         values.insert(_y_key(s), Y0)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(config.calibration.max_iterations)
