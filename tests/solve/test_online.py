@@ -29,17 +29,7 @@ from estimator.sim.metrics import horizontal_errors
 from estimator.solve import graph as g
 from estimator.solve import online
 from estimator.solve.online import OnlineEstimator, run_online
-from tests.support.loaded import DRIFT_DURATION, Loaded, load  # noqa: E402 - shared with the other test module
-
-
-@pytest.fixture(scope="module")
-def swing(simulated) -> Loaded:
-    return load(simulated("pepper", "swing", 0))
-
-
-@pytest.fixture(scope="module")
-def drift(simulated) -> Loaded:
-    return load(simulated("pepper", "drift", 0, duration=DRIFT_DURATION))
+from tests.support.loaded import Loaded
 
 
 def uncorrected(s: Loaded, calibration: Calibration) -> np.ndarray:

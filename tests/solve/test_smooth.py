@@ -23,23 +23,13 @@ from estimator.sim.simulate import load_truth
 from estimator.solve import graph as g
 from estimator.solve import smooth as sm
 from estimator.solve.online import run_online
-from tests.support.loaded import DRIFT_DURATION, Loaded, load  # noqa: E402 - shared with the other test module
+from tests.support.loaded import DRIFT_DURATION, Loaded
 
 
 def uncorrected(s: Loaded, calibration: Calibration) -> np.ndarray:
     X = np.asarray(calibration.mount_T_device.matrix())
     pred, _ = g.predict_footprints(s.samples.map_T_device, X, s.samples.footprint_T_mount)
     return pred
-
-
-@pytest.fixture(scope="module")
-def swing(simulated) -> Loaded:
-    return load(simulated("pepper", "swing", 0))
-
-
-@pytest.fixture(scope="module")
-def drift(simulated) -> Loaded:
-    return load(simulated("pepper", "drift", 0, duration=DRIFT_DURATION))
 
 
 def rms(e: np.ndarray) -> float:

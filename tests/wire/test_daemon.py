@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -35,7 +34,7 @@ from estimator.wire.run import ESTIMATORS, make_estimator
 from estimator.wire.zenoh_io import free_port
 from tests.support.daemon import NO_SCOUTING, RawClient, running_daemon
 from tests.support.paths import ROOT
-from tests.support.processes import subprocess_env
+from tests.support.processes import subprocess_env, wait_listening
 
 GUESS_T = [0.09, 0.0, 0.10]
 GUESS_Q = [0.5, -0.5, -0.5, 0.5]
@@ -400,17 +399,8 @@ def test_the_run_command_stops_cleanly_on_sigterm(config, tmp_path):
          "--listen", f"tcp/127.0.0.1:{port}", "--state-file", str(state_file), "--prefix", "cli/test"],
         cwd=tmp_path, env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        client = None
-        deadline = time.monotonic() + 20
-        while client is None:
-            assert proc.poll() is None, proc.communicate()
-            assert time.monotonic() < deadline, "the daemon never came up"
-            with socket.socket() as s:
-                up = s.connect_ex(("127.0.0.1", port)) == 0
-            if up:
-                client = RawClient(f"tcp/127.0.0.1:{port}", zio.Keys("cli/test"))
-            else:
-                time.sleep(0.05)
+        wait_listening(proc, port, timeout=20.0)
+        client = RawClient(f"tcp/127.0.0.1:{port}", zio.Keys("cli/test"))
         try:
             client.put(zio.DEVICE_POSE, msgs.encode_pose_stamped(3.0, "map", np.zeros(3), np.array([0, 0, 0, 1.0])))
             _, answer = client.footprint(timeout=5)
