@@ -93,3 +93,22 @@ ros:                           # ROS 2 on Zenoh
   profile: slamcal             # slamcal (<prefix>/... keys), bridge (zenoh-bridge-ros2dds keys) or rmw_zenoh
   namespace: ""                # ROS namespace of slamcal's topics (bridge, rmw_zenoh)
   domain_id: 0                 # ROS_DOMAIN_ID (rmw_zenoh)
+
+capture:                       # guided capture (slamcal capture)
+  target:                      # stop when every parameter's 1 sigma is at most this
+    translation: 0.001         # m (tx ty tz)
+    rotation: 0.001            # rad (rx ry rz)
+  joints: null                 # joints it may ask to move; null: every joint on the footprint-mount chain ([]: none)
+  base: true                   # it may ask the base to turn in place and drive (the robot publishes /odom)
+  max_amplitude: 1.0           # rad (m for prismatic joints): a joint sweeps at most this far from standing
+  turn_angle: 1.5708           # rad: one base turn in place
+  drive_distance: 1.0          # m: one straight drive
+  update_interval: 1.0         # s of data between guidance updates
+  update_samples: 400          # device poses an update looks at (a subsample: an update costs little)
+  max_duration: 300.0          # s of data: then it stops and says what was not reached (exit 3)
+
+verify:                        # slamcal verify
+  tolerance:
+    circle_radius: 0.005       # m: the footprint's circle radius during a turn in place (0 for a right X)
+    closure: 0.02              # m: the footprint's closure error of a closed drive
+    residual_ratio: 3.0        # hand-eye residuals (RMS, whitened) over the noise the calibration claims

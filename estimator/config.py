@@ -168,6 +168,45 @@ class RosConfig:
 
 
 @dataclass(frozen=True)
+class CaptureTarget:
+    """The 1-sigma each parameter of X must reach before a guided capture stops."""
+
+    translation: float = 0.001  # m, for tx ty tz
+    rotation: float = 0.001  # rad, for rx ry rz
+
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    """Guided capture (`slamcal capture`): the targets, the motions it may ask for, how often it looks."""
+
+    target: CaptureTarget = field(default_factory=CaptureTarget)
+    joints: tuple[str, ...] | None = None  # joints it may move; None: every joint on the footprint-mount chain
+    base: bool = True  # it may ask the base to turn in place and drive (needs /odom)
+    max_amplitude: float = 1.0  # rad (m for prismatic joints): a joint sweeps at most this far from standing
+    turn_angle: float = 1.5708  # rad: one base turn in place
+    drive_distance: float = 1.0  # m: one straight drive
+    update_interval: float = 1.0  # s of data between guidance updates
+    update_samples: int = 400  # device poses an update looks at (a subsample, so each costs little)
+    max_duration: float = 300.0  # s of data: stop and say what was not reached
+
+
+@dataclass(frozen=True)
+class VerifyTolerance:
+    """Pass / fail bounds of `slamcal verify`."""
+
+    circle_radius: float = 0.005  # m: the footprint's circle radius during a turn in place
+    closure: float = 0.02  # m: footprint closure error of a closed drive
+    residual_ratio: float = 3.0  # hand-eye residuals (RMS, whitened) over the noise the calibration claims
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """`slamcal verify`."""
+
+    tolerance: VerifyTolerance = field(default_factory=VerifyTolerance)
+
+
+@dataclass(frozen=True)
 class Config:
     """A whole slamcal config file."""
 
@@ -184,6 +223,8 @@ class Config:
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     nav: NavConfig = field(default_factory=NavConfig)
     ros: RosConfig = field(default_factory=RosConfig)
+    capture: CaptureConfig = field(default_factory=CaptureConfig)
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
     source: Path | None = None  # the file this was read from (not a YAML key)
 
     @classmethod

@@ -15,3 +15,5 @@ robot:
 extrinsic_guess:             # a HoloLens on the face: x right, y up, z back toward the wearer
   translation: [0.09, 0.0, 0.10]    # m, in Head axes: 9 cm forward, 10 cm up
   rotation_xyzw: [0.5, -0.5, -0.5, 0.5]   # device x = -Head y, device y = Head z, device z = -Head x
+capture:                     # guided capture moves the head only (swinging the legs could topple it)
+  joints: [HeadYaw, HeadPitch]

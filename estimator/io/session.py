@@ -142,6 +142,13 @@ def read_streams(path: str | Path, config: Config, robot: RobotModel | None = No
         raise SessionError(f"session not found: {path}")
     if robot is None and config.robot.urdf is not None:
         robot = RobotModel(config.robot)
+    report = InputReport()
+    raw, deserialize = _read_raw(path, _wanted(config, robot), report)
+    return _streams(path, raw, deserialize, report, config, robot)
+
+
+def _wanted(config: Config, robot: RobotModel | None) -> dict[str, str]:
+    """The topics a session is read from, with their message types."""
     topics = config.topics
     wanted = {topics.device_pose: msgs.POSE_STAMPED}
     if robot is not None:
@@ -151,8 +158,38 @@ def read_streams(path: str | Path, config: Config, robot: RobotModel | None = No
         wanted[topics.mount_pose] = msgs.POSE_STAMPED
     if config.floor is None:
         wanted[topics.floor] = msgs.PLANE
-    report = InputReport()
-    raw, deserialize = _read_raw(path, wanted, report)
+    return wanted
+
+
+def streams_from_messages(messages: list[tuple[str, float, bytes]], config: Config, robot: RobotModel | None = None,
+                          name: str = "<messages>") -> SessionStreams:
+    """``read_streams`` on messages held in memory: (topic, log time [s], CDR bytes), in arrival order.
+
+    The messages a live recording has received so far (``slamcal capture``)
+    become streams exactly as the bag it writes would; topics the session
+    does not read are ignored.
+
+    Raises:
+        SessionError: no usable device pose (or, no URDF, no /mount/pose).
+    """
+    if robot is None and config.robot.urdf is not None:
+        robot = RobotModel(config.robot)
+    wanted = _wanted(config, robot)
+    raw = {topic: _Raw(expected) for topic, expected in wanted.items()}
+    for topic, log_time, data in messages:
+        if topic in raw:
+            raw[topic].items.append((float(log_time), data, None))
+
+    def deserialize(data: bytes, typename: str) -> object:
+        return msgs.TYPESTORE.deserialize_cdr(data, typename)
+
+    return _streams(Path(name), raw, deserialize, InputReport(), config, robot)
+
+
+def _streams(path: Path, raw: dict[str, _Raw], deserialize: Deserializer, report: InputReport, config: Config,
+             robot: RobotModel | None) -> SessionStreams:
+    """Decoded, validated, ordered streams from the raw messages of each topic."""
+    topics = config.topics
     vcfg = config.validation
     lag: dict[str, float] = {}
 

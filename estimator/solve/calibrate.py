@@ -248,10 +248,11 @@ def _pairs_outside_stretches(pairs: MotionPairs, stretches: Stretches) -> np.nda
 
 
 def refine(samples: Samples, pairs: MotionPairs, X0: gtsam.Pose3, config: Config,
-           gains: tuple[float, float] = (1.0, 1.0)) -> tuple[gtsam.Pose3, _Terms]:
+           gains: tuple[float, float] = (1.0, 1.0), motion_weight: float = 1.0) -> tuple[gtsam.Pose3, _Terms]:
     """Levenberg-Marquardt on world, hand-eye and floor factors, then the linearised terms.
 
-    ``gains`` (rotation, translation) scale the configured per-sample sigmas (``_device_sigmas``).
+    ``gains`` (rotation, translation) scale the configured per-sample sigmas (``_device_sigmas``);
+    ``motion_weight`` is ``_linear_terms``'.
     """
     noise = config.noise
     s_dev, s_rob = _device_sigmas(config, gains)
@@ -302,7 +303,8 @@ def refine(samples: Samples, pairs: MotionPairs, X0: gtsam.Pose3, config: Config
             raise CalibrationError(f"the refinement failed: {exc}") from None
     X = values.atPose3(X_KEY)
     Ys = [values.atPose3(_y_key(s)) for s in range(stretches.count)]
-    return X, _linear_terms(samples, pairs, use_pairs, stretches, Ys, floor_idx, X, config, floor_sigmas, gains)
+    return X, _linear_terms(samples, pairs, use_pairs, stretches, Ys, floor_idx, X, config, floor_sigmas, gains,
+                            motion_weight)
 
 
 def _guess_pose(config: Config) -> gtsam.Pose3 | None:
@@ -327,8 +329,14 @@ def _schur_x(H: np.ndarray) -> np.ndarray:
 
 def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, stretches: Stretches,
                   Ys: list[gtsam.Pose3], floor_idx: np.ndarray, X: gtsam.Pose3, config: Config,
-                  floor_sigmas: np.ndarray, gains: tuple[float, float] = (1.0, 1.0)) -> _Terms:
+                  floor_sigmas: np.ndarray, gains: tuple[float, float] = (1.0, 1.0),
+                  motion_weight: float = 1.0) -> _Terms:
     """Information per factor kind and the sandwich covariance of X at the solution.
+
+    ``motion_weight``: each sample stands for this many (the samples are a
+    subsample of a session's): the motion information and the motion part of
+    the sandwich count that many times. The floor's does not: its error is
+    the plane messages', and a subsample keeps every plane.
 
     A pair's residual depends on the noise of its two samples,
     e ~= -(eta_j - Ad(B^-1) eta_i) + Ad(X^-1) (nu_j - Ad(A^-1) nu_i) (eta the
@@ -363,12 +371,12 @@ def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, s
                                math.sqrt(float(e[3:] @ np.linalg.solve(cov[3:, 3:], e[3:])))))
         w = _huber_weight(math.sqrt(m2), k_huber)
         JW = w * J.T @ W
-        H_motion += JW @ J
+        H_motion += motion_weight * (JW @ J)
         totals["chi2"] += w * m2
         totals["expected"] += w * 6.0
         rot_res.append(float(np.linalg.norm(e[:3])))
         tra_res.append(float(np.linalg.norm(e[3:])))
-        return JW
+        return JW * math.sqrt(motion_weight)  # the influence: its square counts motion_weight times
 
     for p in use_pairs:
         A = poses.to_pose3(pairs.A[p])
@@ -445,8 +453,30 @@ def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, s
     )
 
 
+def information_at(samples: Samples, X: gtsam.Pose3, config: Config, motion_weight: float = 1.0) -> _Terms:
+    """The linearised terms of the refined problem at a given X, without solving (noise-free samples).
+
+    Each still stretch's ``Y = map_T_odom`` is taken from its first sample, as
+    the refinement starts it: exact when the samples are noise-free (a plan's
+    synthetic motions), so the information and the sandwich covariance are
+    those a calibration would report on such a motion.
+    """
+    pairs = select_pairs(samples, config)
+    stretches = static_stretches(samples, config.calibration.min_rotation)
+    use_pairs = _pairs_outside_stretches(pairs, stretches)
+    Ys = []
+    for s in range(stretches.count):
+        k = int(np.flatnonzero(stretches.label == s)[0])
+        Ys.append(poses.to_pose3(samples.map_T_device[k] @ poses.inverse(X.matrix())
+                                 @ poses.inverse(samples.odom_T_mount[k])))
+    noise = config.noise
+    floor_sigmas = np.array([noise.floor_distance, noise.floor_angle, noise.floor_angle])
+    return _linear_terms(samples, pairs, use_pairs, stretches, Ys, _floor_indices(samples), X, config, floor_sigmas,
+                         motion_weight=motion_weight)
+
+
 def _refit_noise(samples: Samples, pairs: MotionPairs, X: gtsam.Pose3, terms: _Terms,
-                 config: Config) -> tuple[gtsam.Pose3, _Terms, tuple[float, float]]:
+                 config: Config, motion_weight: float = 1.0) -> tuple[gtsam.Pose3, _Terms, tuple[float, float]]:
     """Refine again at the noise the residuals show, rotation and translation each by its own residuals.
 
     Noise the config did not expect (a noisier device, a tag tracker, a drifting
@@ -479,7 +509,7 @@ def _refit_noise(samples: Samples, pairs: MotionPairs, X: gtsam.Pose3, terms: _T
         gains = (gains[0] * step[0], gains[1] * step[1])
         log.info("the motion residuals are %.2f x (rotation) and %.2f x (translation) the configured noise: "
                  "refining again with that noise", *gains)
-        X, terms = refine(samples, pairs, X, config, gains)
+        X, terms = refine(samples, pairs, X, config, gains, motion_weight)
         step = steps(terms)
     return X, terms, gains
 
@@ -535,7 +565,8 @@ def calibrate_session(path: str | Path, config: Config, robot: RobotModel | None
     return result
 
 
-def calibrate(samples: Samples, config: Config, timing: Timing | None = None) -> CalibrationResult:
+def calibrate(samples: Samples, config: Config, timing: Timing | None = None,
+              motion_weight: float = 1.0) -> CalibrationResult:
     """Estimate X = mount_T_device from a session's motions (and floor).
 
     Args:
@@ -543,6 +574,9 @@ def calibrate(samples: Samples, config: Config, timing: Timing | None = None) ->
         config: the slamcal config.
         timing: the ``estimator.timing.offline.Timing`` the samples were aligned with
             (its keys go into calib.yaml: ``time_offset``, ``joint_latency``, ...).
+        motion_weight: the samples are a subsample, each standing for this many
+            of the session's (guided capture's cheap look): the motion
+            information counts that many times, the floor's once.
 
     Raises:
         CalibrationError: too few informative motions to start.
@@ -562,8 +596,8 @@ def calibrate(samples: Samples, config: Config, timing: Timing | None = None) ->
         samples = rescale_odometry(samples, *scales)
         pairs = select_pairs(samples, config)
     X0, cf_info = closed_form_start(samples, pairs, config)
-    X, terms = refine(samples, pairs, X0, config)
-    X, terms, gains = _refit_noise(samples, pairs, X, terms, config)
+    X, terms = refine(samples, pairs, X0, config, motion_weight=motion_weight)
+    X, terms, gains = _refit_noise(samples, pairs, X, terms, config, motion_weight)
     obs = observability(X, terms)
     scale = terms.chi2 / max(terms.expected_chi2 - 6.0, 1.0)
     # The residuals say how good the noise settings were: scale the covariance by it.
