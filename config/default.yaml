@@ -104,7 +104,7 @@ capture:                       # guided capture (slamcal capture)
   turn_angle: 1.5708           # rad: one base turn in place
   drive_distance: 1.0          # m: one straight drive
   update_interval: 1.0         # s of data between guidance updates
-  update_samples: 400          # device poses an update looks at (a subsample: an update costs little)
+  update_samples: 250          # device poses an update looks at (a subsample: an update costs little)
   max_duration: 300.0          # s of data: then it stops and says what was not reached (exit 3)
 
 verify:                        # slamcal verify

@@ -26,6 +26,8 @@ COMMANDS = [
     ("record", "estimator.wire.record", "write what is on the slamcal keys to rosbag2 MCAP"),
     ("echo", "estimator.wire.echo", "print decoded messages on a Zenoh key"),
     ("import", "estimator.timing.importing", "two plain trajectories (TUM or CSV) into a session"),
+    ("capture", "estimator.wire.capture", "guided calibration capture: the next motion, until every sigma is met"),
+    ("verify", "estimator.solve.verify", "check a calibration on a session it was not fitted on"),
 ]
 
 

@@ -186,7 +186,7 @@ class CaptureConfig:
     turn_angle: float = 1.5708  # rad: one base turn in place
     drive_distance: float = 1.0  # m: one straight drive
     update_interval: float = 1.0  # s of data between guidance updates
-    update_samples: int = 400  # device poses an update looks at (a subsample, so each costs little)
+    update_samples: int = 250  # device poses an update looks at (a subsample, so each costs little)
     max_duration: float = 300.0  # s of data: stop and say what was not reached
 
 

@@ -37,8 +37,8 @@ RANK = {
     "estimator.cli": 8,
     "estimator": 8,  # estimator/__init__.py
 }
-# The one place the transport layer reaches the solvers.
-WIRE_TO_SOLVE = {"estimator.wire.run"}
+# The places the transport layer reaches the solvers: the daemon's estimator, the guided capture.
+WIRE_TO_SOLVE = {"estimator.wire.run", "estimator.wire.capture"}
 
 
 def _module_name(path: Path) -> str:

@@ -147,6 +147,33 @@ def read_streams(path: str | Path, config: Config, robot: RobotModel | None = No
     return _streams(path, raw, deserialize, report, config, robot)
 
 
+def session_messages(path: str | Path) -> list[tuple[str, str, float, bytes]]:
+    """Every message of a bag in log-time order: (topic, message type, log time [s], raw bytes).
+
+    For replaying a session through logic that takes messages as they came
+    (``slamcal capture --from-session``). Only rosbag2 (CDR) sessions.
+
+    Raises:
+        SessionError: missing, unreadable, or a ROS 1 bag.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise SessionError(f"session not found: {path}")
+    out = []
+    try:
+        with AnyReader([path], default_typestore=msgs.TYPESTORE) as reader:
+            if not reader.is2:
+                raise SessionError(f"{path}: a ROS 1 bag; replaying needs a rosbag2 session (CDR)")
+            for conn, t_ns, data in reader.messages():
+                out.append((conn.topic, conn.msgtype, t_ns / 1e9, bytes(data)))
+    except SessionError:
+        raise
+    except Exception as exc:  # any failure of a foreign file format is the file's
+        detail = " ".join(str(exc).split())[:160]
+        raise SessionError(f"{path}: not a readable bag ({type(exc).__name__}: {detail})") from None
+    return out
+
+
 def _wanted(config: Config, robot: RobotModel | None) -> dict[str, str]:
     """The topics a session is read from, with their message types."""
     topics = config.topics

@@ -79,6 +79,9 @@ class CalibrationResult:
     seconds: float = 0.0
     timing: Timing | None = None  # the clock offset and joint latency the samples were aligned with
     samples: Samples | None = None  # set by calibrate_session: the aligned samples
+    # The information on X (6x6, tx..rz, mount axes; the Y's marginalised out): unlike the
+    # covariance, it keeps the couplings of what is undetermined (guided capture plans with it).
+    information: np.ndarray | None = None
 
     @property
     def undetermined(self) -> list[str]:
@@ -629,9 +632,11 @@ def calibrate(samples: Samples, config: Config, timing: Timing | None = None,
     if timing is not None:
         extra.update(timing.as_extra())
     calibration = Calibration(samples.mount_frame, X, cov, obs, extra)
+    H_x = _schur_x(terms.H_motion + terms.H_floor + terms.H_prior)
+    cov_x = covariance_in_mount_axes(X, np.linalg.inv(H_x + np.eye(6) / REGULARISER_SIGMA**2))
     elapsed = time.perf_counter() - start
     log.info("calibrated in %.2f s from %d pairs; observability %s", elapsed, len(pairs), obs)
-    return CalibrationResult(calibration, pairs, X0, residuals, elapsed, timing)
+    return CalibrationResult(calibration, pairs, X0, residuals, elapsed, timing, information=np.linalg.inv(cov_x))
 
 
 def undetermined_message(calibration: Calibration) -> str:

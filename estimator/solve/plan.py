@@ -59,6 +59,8 @@ PAUSE = 1.0  # s of standing still after each motion (the device settles; a stil
 PLAN_RATE = 30.0  # Hz: device poses of the synthetic samples
 NOMINAL_X = (np.array([0.1, 0.0, 0.1]), np.array([0.0, 0.0, 0.0, 1.0]))  # without extrinsic_guess
 MAX_SCRIPT = 40  # motions at most in a script
+REUSE_TRANSLATION = 0.005  # m: a motion's information is reused while X stays this near (and REUSE_ROTATION)
+REUSE_ROTATION = 0.005  # rad
 THRESHOLDS = np.array([DETERMINED_TRANSLATION] * 3 + [DETERMINED_ROTATION] * 3)
 
 
@@ -435,15 +437,28 @@ class Planner:
     def __init__(self, robot: RobotModel, config: Config) -> None:
         self.robot = robot
         self.config = config
-        self._cache: dict[tuple, np.ndarray] = {}
+        self._cache: dict[tuple, tuple[gtsam.Pose3, np.ndarray]] = {}
         self._floor: np.ndarray | None = None
 
     def info(self, motion: Motion, X: gtsam.Pose3) -> np.ndarray:
-        """The information of one motion (alone, no floor), cached by the motion."""
+        """The information of one motion (alone, no floor) at X, cached by the motion while X stays near.
+
+        What a motion leaves free depends on X (a rotation's free direction
+        moves the device origin about the axis), so the information is
+        recomputed once X has moved by more than ``REUSE_TRANSLATION`` /
+        ``REUSE_ROTATION`` from where it was computed.
+        """
         key = motion.key
-        if key not in self._cache:
-            self._cache[key] = information(self.robot, self.config, X, [motion], floor=False)
-        return self._cache[key]
+        cached = self._cache.get(key)
+        if cached is not None:
+            X_at, H = cached
+            moved = X_at.between(X)
+            if (np.linalg.norm(moved.translation()) <= REUSE_TRANSLATION
+                    and np.linalg.norm(gtsam.Rot3.Logmap(moved.rotation())) <= REUSE_ROTATION):
+                return H
+        H = information(self.robot, self.config, X, [motion], floor=False)
+        self._cache[key] = (X, H)
+        return H
 
     def floor_rate(self, X: gtsam.Pose3) -> np.ndarray:
         """The floor's information per second of standing on it (a plane message a second)."""
