@@ -109,7 +109,6 @@ class Driver:
     # ------------------------------------------------------------------ publishing
     def _publish_until(self, t_end: float) -> None:
         """Publish every stream's samples in (published, t_end], paced at ``rate``."""
-        topics = self.rob.config.topics
         while self._published < t_end - 1e-9:
             t1 = min(self._published + STEP, t_end)
             batches = []
@@ -131,9 +130,9 @@ class Driver:
                               msgs.encode_joint_state(self.start + t, self.rob.reported, values[i]))
             if len(odom_t):
                 x, y, yaw, _ = self.timeline.base(odom_t)
-                O = planar(x + self.rng.normal(0, 1e-3, len(x)), y + self.rng.normal(0, 1e-3, len(x)),
+                odom_T = planar(x + self.rng.normal(0, 1e-3, len(x)), y + self.rng.normal(0, 1e-3, len(x)),
                            yaw + self.rng.normal(0, 1e-3, len(x)))
-                tr, q = poses.to_tq(O)
+                tr, q = poses.to_tq(odom_T)
                 for i, t in enumerate(odom_t):
                     self._put(zio.ODOM, msgs.ODOMETRY, msgs.encode_odometry(
                         self.start + t, "odom", self.rob.model.footprint_frame, tr[i], q[i]))

@@ -55,7 +55,6 @@ from estimator.solve.plan import (
     info_of,
     nominal_x,
     score,
-    sigmas,
     targets,
     why_undetermined,
 )
@@ -110,10 +109,9 @@ class Capture:
     def __init__(self, config: Config, robot: RobotModel) -> None:
         self.config = config
         self.robot = robot
-        self.cheap = dataclasses.replace(
-            config, calibration=dataclasses.replace(config.calibration,
-                                                    max_pairs=min(CHEAP_PAIRS, config.calibration.max_pairs),
-                                                    max_iterations=min(CHEAP_ITERATIONS, config.calibration.max_iterations)))
+        cal = config.calibration
+        self.cheap = dataclasses.replace(config, calibration=dataclasses.replace(
+            cal, max_pairs=min(CHEAP_PAIRS, cal.max_pairs), max_iterations=min(CHEAP_ITERATIONS, cal.max_iterations)))
         self.planner = Planner(robot, config)
         self.goal = targets(config)
         self.messages: list[tuple[str, float, bytes]] = []
