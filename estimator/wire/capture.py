@@ -101,15 +101,20 @@ def _robot(config: Config) -> RobotModel:
     return RobotModel(config.robot)
 
 
+def _write(result: CaptureResult | None, out: Path) -> None:
+    """DIR/calib.yaml from the full calibration, when there is one."""
+    if result is not None and result.calibration is not None:
+        write_calibration(result.calibration, out / "calib.yaml")
+
+
 def _finish(result: CaptureResult | None, out: Path, printer: Any) -> int:
-    """Write calib.yaml, say how it ended, and the exit status."""
+    """Say how it ended (calib.yaml is written), and the exit status."""
     if result is None:
         raise SessionError("capture: stopped before any motion could be calibrated: nothing written but the session")
     if result.calibration is None:
         raise SessionError(f"capture: {result.state}, but the session holds too few motions to calibrate")
-    path = write_calibration(result.calibration, out / "calib.yaml")
     std = result.calibration.std
-    printer(f"{result.state}: wrote {path}; std " + ", ".join(f"{p} {s:.2e}" for p, s in std.items()))
+    printer(f"{result.state}: wrote {out / 'calib.yaml'}; std " + ", ".join(f"{p} {s:.2e}" for p, s in std.items()))
     if result.state != "done":
         raise UndeterminedError(result.message())
     return 0
@@ -117,7 +122,10 @@ def _finish(result: CaptureResult | None, out: Path, printer: Any) -> int:
 
 def from_session(session: Path, config: Config, out: Path, printer: Any = print,
                  quiet: bool = False) -> tuple[CaptureResult | None, list[dict[str, Any]]]:
-    """Feed a recorded session through the capture; write DIR/session (the messages used). Returns the guidance too."""
+    """Feed a recorded session through the capture; write DIR/session (the messages used) and DIR/calib.yaml.
+
+    Returns how it ended and every guidance.
+    """
     robot = _robot(config)
     capture = Capture(config, robot)
     items = session_messages(session)
@@ -141,13 +149,17 @@ def from_session(session: Path, config: Config, out: Path, printer: Any = print,
     with SessionWriter(out / "session") as writer:
         for topic, msgtype, log_time, raw in items[:used]:
             writer.write_raw(topic, msgtype, log_time, raw)
+    _write(capture.result, out)
     return capture.result, guidance
 
 
 def live(config: Config, keys: zio.Keys, zsession: zenoh.Session, out: Path, *, command: bool = False,
          stop: threading.Event | None = None, printer: Any = print, quiet: bool = False,
          split_every: float = 5.0) -> tuple[CaptureResult | None, list[dict[str, Any]]]:
-    """Record and guide until the capture ends or ``stop`` is set; returns how it ended and every guidance."""
+    """Record DIR/session and guide until the capture ends or ``stop`` is set; then DIR/calib.yaml.
+
+    Returns how it ended and every guidance.
+    """
     robot = _robot(config)
     capture = Capture(config, robot)
     stop = stop or threading.Event()
@@ -189,6 +201,7 @@ def live(config: Config, keys: zio.Keys, zsession: zenoh.Session, out: Path, *, 
         last = capture.last or {}
         capture.result = CaptureResult("stopped", full, last, {}, [
             p for p, e in last.get("parameters", {}).items() if not e["met"] and e["determinable"]])
+    _write(capture.result, out)
     return capture.result, guidance
 
 
