@@ -524,11 +524,12 @@ def format_plan(plan: Plan, config: Config) -> str:
     """The plan as text, for the terminal."""
     lines = [f"motions this robot may make (base {'moves' if plan.base else 'stays'}; floor "
              f"{'there' if plan.floor else 'absent'}):"]
+    width = max([len(m["motion"]) for m in plan.motions] + [5])
     for m in plan.motions:
         det = " ".join(m["determines"]) or "nothing"
-        lines.append(f"  {m['motion']:<14} {m['fig4']:<20} determines {det:<20} ({m['duration_s']:.1f} s)")
+        lines.append(f"  {m['motion']:<{width}} {m['fig4']:<20} determines {det:<12} ({m['duration_s']:.1f} s)")
     if plan.floor:
-        lines.append(f"  {'floor':<14} {'(a plane a second)':<20} determines {' '.join(plan.floor_determines)}")
+        lines.append(f"  {'floor':<{width}} {'(a plane a second)':<20} determines {' '.join(plan.floor_determines)}")
     t = config.capture.target
     lines.append(f"script to {t.translation * 1e3:g} mm / {t.rotation * 1e3:g} mrad (forecast):")
     for i, step in enumerate(plan.script, 1):

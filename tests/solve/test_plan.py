@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from estimator import cli
@@ -82,3 +83,34 @@ def test_the_cli_plan_says_tz_cannot_be_determined_on_the_rover_without_a_floor(
     assert "tz: cannot be determined" in out
     assert cli.main(["capture", "--plan", "--config", str(config)]) == 0
     assert "cannot be determined" not in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("robot", ["pepper", "rover", "ur5"])
+def test_a_rotation_determines_what_is_orthogonal_to_its_axis_in_mount_axes(robots_dir, robot) -> None:
+    """Fig. 4 generalised: a rotation about mount axis k determines the other two translations and rotations."""
+    config = _config(robots_dir, robot)
+    plan = make_plan(RobotModel(config.robot), config, floor=True, base=config.capture.base)
+    names = ("x", "y", "z")
+    checked = 0
+    for m in plan.motions:
+        if m["kind"] == "drive":
+            continue
+        k = int(abs(np.asarray(m["axis_mount"])).argmax())
+        if abs(m["axis_mount"][k]) < 0.99:
+            continue
+        others = {f"t{a}" for a in names if a != names[k]} | {f"r{a}" for a in names if a != names[k]}
+        assert set(m["determines"]) == others, (m["motion"], m["axis_mount"])
+        checked += 1
+    assert checked >= 2
+    assert plan.reached and plan.undetermined == {}
+
+
+def test_the_ur5_wrist_plan_turns_the_wrist_about_both_axes(robots_dir) -> None:
+    config = _config(robots_dir, "ur5")
+    plan = make_plan(RobotModel(config.robot), config, floor=False, base=config.capture.base)
+    motions = _by_name(plan)
+    assert set(motions) == {"wrist_2_joint", "wrist_3_joint"}  # capture.joints; the arm does not drive
+    assert motions["wrist_2_joint"]["fig4"] == "horizontal_rotation"
+    assert motions["wrist_3_joint"]["fig4"] == "vertical_rotation"
+    assert {s["motion"] for s in plan.script} == {"wrist_2_joint", "wrist_3_joint"}
+    assert plan.reached and plan.undetermined == {}
