@@ -81,6 +81,9 @@ zenoh:
   connect: []                  # endpoints to connect to, e.g. tcp/127.0.0.1:7447 (--connect adds)
   listen: []                   # endpoints to listen on (--listen adds)
   multicast_scouting: true     # find peers on the LAN by multicast
+  config_file: null            # a Zenoh JSON5 config (TLS, authentication, access control...) loaded first, the
+                               #   keys above on top (a mode or scouting other than the default, endpoints added);
+                               #   relative to this file; --zenoh-config overrides it. Its contents are never logged
 
 nav:                           # the navigation outputs (<prefix>/tf, <prefix>/pose)
   map_frame: map               # the navigation map frame's name (z up, the floor at z = 0); the device's own map is
@@ -91,5 +94,20 @@ nav:                           # the navigation outputs (<prefix>/tf, <prefix>/p
 
 ros:                           # ROS 2 on Zenoh
   profile: slamcal             # slamcal (<prefix>/... keys), bridge (zenoh-bridge-ros2dds keys) or rmw_zenoh
-  namespace: ""                # ROS namespace of slamcal's topics (bridge, rmw_zenoh)
-  domain_id: 0                 # ROS_DOMAIN_ID (rmw_zenoh)
+                               #   (ROS 2's Zenoh middleware: its keys, liveliness tokens and attachments);
+                               #   --ros-profile overrides it
+  namespace: ""                # ROS namespace of slamcal's topics and of its node `slamcal` (bridge, rmw_zenoh)
+  domain_id: 0                 # ROS_DOMAIN_ID (rmw_zenoh), 0 to 232
+  topics:                      # the ROS topic of each stream, under the namespace (bridge, rmw_zenoh)
+    device_pose: /device/pose          # in: geometry_msgs/msg/PoseStamped
+    joint_states: /joint_states        # in: sensor_msgs/msg/JointState
+    odom: /odom                        # in: nav_msgs/msg/Odometry
+    floor: /floor                      # in: shape_msgs/msg/Plane
+    initialpose: /initialpose          # in: geometry_msgs/msg/PoseWithCovarianceStamped
+    device_points: /device/points      # in: sensor_msgs/msg/PointCloud2
+    footprint_pose: /footprint/pose    # out: geometry_msgs/msg/PoseWithCovarianceStamped
+    pose: /pose                        # out: geometry_msgs/msg/PoseWithCovarianceStamped, transient local
+    tf: /tf                            # out: tf2_msgs/msg/TFMessage
+    map: /map                          # out: nav_msgs/msg/OccupancyGrid, transient local
+    calibration: /slamcal/calibration  # out: geometry_msgs/msg/PoseWithCovarianceStamped, transient local
+    status: /slamcal/status            # out: std_msgs/msg/String (the status JSON)

@@ -146,6 +146,9 @@ class ZenohConfig:
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     multicast_scouting: bool = True
+    # A Zenoh JSON5 config file (TLS, authentication, access control, ...) loaded first, the keys above on top;
+    # resolved against the config file's folder. `--zenoh-config` on the CLI overrides it.
+    config_file: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -158,13 +161,36 @@ class NavConfig:
     publish_odom: bool = False  # also publish a continuous odom -> footprint from the device
 
 
+ROS_PROFILES = ("slamcal", "bridge", "rmw_zenoh")
+SLAMCAL, BRIDGE, RMW_ZENOH = ROS_PROFILES
+
+
+@dataclass(frozen=True)
+class RosTopicsConfig:
+    """The ROS topic name of each stream (bridge and rmw_zenoh profiles), under ``ros.namespace``."""
+
+    device_pose: str = "/device/pose"  # in, geometry_msgs/msg/PoseStamped
+    joint_states: str = "/joint_states"  # in, sensor_msgs/msg/JointState
+    odom: str = "/odom"  # in, nav_msgs/msg/Odometry
+    floor: str = "/floor"  # in, shape_msgs/msg/Plane
+    initialpose: str = "/initialpose"  # in, geometry_msgs/msg/PoseWithCovarianceStamped
+    device_points: str = "/device/points"  # in, sensor_msgs/msg/PointCloud2
+    footprint_pose: str = "/footprint/pose"  # out, geometry_msgs/msg/PoseWithCovarianceStamped
+    pose: str = "/pose"  # out, geometry_msgs/msg/PoseWithCovarianceStamped (latched)
+    tf: str = "/tf"  # out, tf2_msgs/msg/TFMessage
+    map: str = "/map"  # out, nav_msgs/msg/OccupancyGrid (latched)
+    calibration: str = "/slamcal/calibration"  # out, geometry_msgs/msg/PoseWithCovarianceStamped (latched)
+    status: str = "/slamcal/status"  # out, std_msgs/msg/String holding the status JSON
+
+
 @dataclass(frozen=True)
 class RosConfig:
     """How slamcal's streams meet ROS 2 on Zenoh."""
 
     profile: str = "slamcal"  # slamcal (<prefix>/... keys), bridge (zenoh-bridge-ros2dds) or rmw_zenoh
-    namespace: str = ""  # the ROS namespace of slamcal's topics (bridge and rmw_zenoh)
+    namespace: str = ""  # the ROS namespace of slamcal's topics and node (bridge and rmw_zenoh)
     domain_id: int = 0  # ROS_DOMAIN_ID (rmw_zenoh)
+    topics: RosTopicsConfig = field(default_factory=RosTopicsConfig)
 
 
 @dataclass(frozen=True)
@@ -233,8 +259,12 @@ class Config:
                     f"{where}: extrinsic_guess.rotation_xyzw: not a unit quaternion (norm {norm:.4f})"
                 )
             guess = ExtrinsicGuess(guess.translation, tuple(c / norm for c in guess.rotation_xyzw))  # type: ignore[arg-type]
+        zenoh = config.zenoh
+        if zenoh.config_file is not None and base is not None and not zenoh.config_file.is_absolute():
+            zenoh = dataclasses.replace(zenoh, config_file=base / zenoh.config_file)
+        check_ros(config.ros, where)
         return dataclasses.replace(
-            config, robot=robot, floor=floor, extrinsic_guess=guess,
+            config, robot=robot, floor=floor, extrinsic_guess=guess, zenoh=zenoh,
             source=Path(where) if base is not None else None,
         )
 
@@ -243,6 +273,51 @@ class Config:
         out = to_plain(self)
         out.pop("source", None)
         return out
+
+
+def check_ros_name(name: str, what: str, *, namespace: bool = False) -> str:
+    """A ROS name (a topic, or with ``namespace`` a namespace, which may be empty) checked by ROS's rules.
+
+    Letters, digits, ``_`` and ``/`` separators; no empty token (``//``), no
+    trailing ``/``, no token starting with a digit. Leading ``/`` optional.
+
+    Raises:
+        ConfigError: naming ``what``.
+    """
+    tokens = name.strip("/").split("/") if name.strip("/") else []
+    problem = None
+    if not tokens and not namespace:
+        problem = "a topic name must not be empty"
+    elif name.endswith("/") and name != "/":
+        problem = "no trailing '/'"
+    elif "//" in name:
+        problem = "empty token ('//')"
+    for token in tokens:
+        if problem:
+            break
+        if not token or not all(c.isascii() and (c.isalnum() or c == "_") for c in token):
+            problem = f"token {token!r}: only letters, digits and '_' allowed"
+        elif token[0].isdigit():
+            problem = f"token {token!r} starts with a digit"
+    if problem:
+        raise ConfigError(f"{what}: {name!r} is not a valid ROS {'namespace' if namespace else 'name'}: {problem}")
+    return name
+
+
+def check_ros(ros: RosConfig, where: str = "<config>") -> RosConfig:
+    """The ``ros`` section checked: a known profile, ROS names, a domain id ROS accepts.
+
+    Raises:
+        ConfigError: naming the key.
+    """
+    if ros.profile not in ROS_PROFILES:
+        raise ConfigError(f"{where}: ros.profile: expected one of {', '.join(ROS_PROFILES)}, got {ros.profile!r}")
+    if not 0 <= ros.domain_id <= 232:
+        raise ConfigError(f"{where}: ros.domain_id: expected 0 to 232 (ROS_DOMAIN_ID), got {ros.domain_id}")
+    check_ros_name(ros.namespace, f"{where}: ros.namespace", namespace=True)
+    for f in dataclasses.fields(RosTopicsConfig):
+        check_ros_name(getattr(ros.topics, f.name), f"{where}: ros.topics.{f.name}")
+    return ros
 
 
 def _first_line(exc: Exception) -> str:

@@ -4,6 +4,10 @@ The daemon (``wire.daemon``) and every estimator (``solve.passthrough``,
 ``solve.online``) depend on this module and it on neither. Samples are
 validated before they arrive here (``io.validate``); poses are (4, 4)
 homogeneous matrices, stamps seconds on the clock of the stream they came on.
+Stamped samples also carry their header stamp exactly, as integer
+nanoseconds (``stamp_ns``, None when unknown): float seconds resolve only
+about 240 ns near today's epoch times, and an answer carries its input's
+stamp to the nanosecond (``FootprintEstimate.stamp_ns``).
 """
 
 from __future__ import annotations
@@ -28,12 +32,14 @@ class DevicePose:
             ``relocalization_jump`` or ``relocalization_return``; or
             ``clock_reset`` (the stamps restarted more than ``CLOCK_RESET``
             seconds back: a new stream, history no longer applies).
+        stamp_ns: the header stamp exactly [ns], or None.
     """
 
     stamp: float
     frame_id: str
     map_T_device: np.ndarray
     event: str = Event.OK
+    stamp_ns: int | None = None
 
 
 @dataclass(frozen=True)
@@ -44,6 +50,7 @@ class JointSample:
     names: tuple[str, ...]
     positions: np.ndarray
     event: str = Event.OK
+    stamp_ns: int | None = None  # the header stamp exactly [ns]
 
 
 @dataclass(frozen=True)
@@ -55,6 +62,7 @@ class OdomSample:
     child_frame_id: str
     odom_T_footprint: np.ndarray
     event: str = Event.OK
+    stamp_ns: int | None = None  # the header stamp exactly [ns]
 
 
 @dataclass(frozen=True)
@@ -75,6 +83,8 @@ class FootprintEstimate:
         map_T_footprint: (4, 4).
         covariance_ros: (6, 6), ROS order (x, y, z, rot x, rot y, rot z), map axes.
         calibration_changed: X changed noticeably: publish /calibration now.
+        stamp_ns: the device pose's ``stamp_ns`` it answers (exact); None: the
+            daemon takes the pose's when ``stamp`` is the pose's.
     """
 
     stamp: float
@@ -82,6 +92,7 @@ class FootprintEstimate:
     map_T_footprint: np.ndarray
     covariance_ros: np.ndarray
     calibration_changed: bool = False
+    stamp_ns: int | None = None
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,7 @@ POSE_WITH_COVARIANCE = "geometry_msgs/msg/PoseWithCovarianceStamped"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
 OCCUPANCY_GRID = "nav_msgs/msg/OccupancyGrid"
+STRING = "std_msgs/msg/String"  # text (the status JSON) on ROS topics and in bags
 
 _T = TYPESTORE.types
 _Time = _T["builtin_interfaces/msg/Time"]
@@ -49,6 +50,7 @@ class PoseValue:
     translation: np.ndarray  # (3,) m
     quat_xyzw: np.ndarray  # (4,)
     child_frame_id: str = ""
+    stamp_ns: int | None = None  # the header stamp exactly, in integer nanoseconds (None: not known)
 
 
 @dataclass(frozen=True)
@@ -58,6 +60,7 @@ class JointValue:
     stamp: float
     names: tuple[str, ...]
     positions: np.ndarray  # (len(names),) rad or m
+    stamp_ns: int | None = None  # the header stamp exactly [ns]
 
 
 @dataclass(frozen=True)
@@ -67,15 +70,25 @@ class PlaneValue:
     coef: np.ndarray  # (4,)
 
 
-def stamp_of(seconds: float) -> object:
-    """A builtin_interfaces Time from seconds (rounded to the nanosecond)."""
-    ns = int(round(seconds * 1e9))
+def stamp_of(seconds: float, stamp_ns: int | None = None) -> object:
+    """A builtin_interfaces Time: exactly ``stamp_ns`` [ns] when given, else ``seconds`` rounded to the nanosecond.
+
+    Float seconds cannot hold a nanosecond near today's epoch times (their
+    resolution there is about 240 ns): an answer that must carry its input's
+    stamp exactly passes that stamp's integer nanoseconds.
+    """
+    ns = int(round(seconds * 1e9)) if stamp_ns is None else int(stamp_ns)
     return _Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
 def seconds_of(stamp: object) -> float:
     """Seconds from a builtin_interfaces Time."""
     return stamp.sec + stamp.nanosec * 1e-9  # type: ignore[attr-defined]
+
+
+def nanoseconds_of(stamp: object) -> int:
+    """Integer nanoseconds from a builtin_interfaces Time (exact)."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)  # type: ignore[attr-defined]
 
 
 def _pose_msg(translation: np.ndarray, quat_xyzw: np.ndarray) -> object:
@@ -89,16 +102,19 @@ def _pose_values(pose: object) -> tuple[np.ndarray, np.ndarray]:
     return np.array([p.x, p.y, p.z], dtype=float), np.array([o.x, o.y, o.z, o.w], dtype=float)
 
 
-def encode_pose_stamped(stamp: float, frame_id: str, translation: np.ndarray, quat_xyzw: np.ndarray) -> bytes:
-    """CDR bytes of a geometry_msgs/msg/PoseStamped."""
-    msg = _T[POSE_STAMPED](header=_Header(stamp=stamp_of(stamp), frame_id=frame_id), pose=_pose_msg(translation, quat_xyzw))
+def encode_pose_stamped(stamp: float, frame_id: str, translation: np.ndarray, quat_xyzw: np.ndarray, *,
+                        stamp_ns: int | None = None) -> bytes:
+    """CDR bytes of a geometry_msgs/msg/PoseStamped (``stamp_ns``: the exact stamp, see ``stamp_of``)."""
+    msg = _T[POSE_STAMPED](header=_Header(stamp=stamp_of(stamp, stamp_ns), frame_id=frame_id),
+                           pose=_pose_msg(translation, quat_xyzw))
     return bytes(TYPESTORE.serialize_cdr(msg, POSE_STAMPED))
 
 
-def encode_joint_state(stamp: float, names: list[str] | tuple[str, ...], positions: np.ndarray) -> bytes:
+def encode_joint_state(stamp: float, names: list[str] | tuple[str, ...], positions: np.ndarray, *,
+                       stamp_ns: int | None = None) -> bytes:
     """CDR bytes of a sensor_msgs/msg/JointState (positions only)."""
     msg = _T[JOINT_STATE](
-        header=_Header(stamp=stamp_of(stamp), frame_id=""),
+        header=_Header(stamp=stamp_of(stamp, stamp_ns), frame_id=""),
         name=list(names),
         position=np.asarray(positions, dtype=np.float64),
         velocity=np.zeros(0, dtype=np.float64),
@@ -108,12 +124,13 @@ def encode_joint_state(stamp: float, names: list[str] | tuple[str, ...], positio
 
 
 def encode_odometry(
-    stamp: float, frame_id: str, child_frame_id: str, translation: np.ndarray, quat_xyzw: np.ndarray
+    stamp: float, frame_id: str, child_frame_id: str, translation: np.ndarray, quat_xyzw: np.ndarray, *,
+    stamp_ns: int | None = None,
 ) -> bytes:
     """CDR bytes of a nav_msgs/msg/Odometry carrying odom_T_footprint (zero twist)."""
     zero = _Vector3(x=0.0, y=0.0, z=0.0)
     msg = _T[ODOMETRY](
-        header=_Header(stamp=stamp_of(stamp), frame_id=frame_id),
+        header=_Header(stamp=stamp_of(stamp, stamp_ns), frame_id=frame_id),
         child_frame_id=child_frame_id,
         pose=_PoseWithCovariance(pose=_pose_msg(translation, quat_xyzw), covariance=np.zeros(36)),
         twist=_TwistWithCovariance(twist=_Twist(linear=zero, angular=zero), covariance=np.zeros(36)),
@@ -128,21 +145,28 @@ def encode_plane(coef: np.ndarray) -> bytes:
 
 
 def encode_pose_with_covariance(
-    stamp: float, frame_id: str, translation: np.ndarray, quat_xyzw: np.ndarray, covariance_ros: np.ndarray
+    stamp: float, frame_id: str, translation: np.ndarray, quat_xyzw: np.ndarray, covariance_ros: np.ndarray, *,
+    stamp_ns: int | None = None,
 ) -> bytes:
     """CDR bytes of a geometry_msgs/msg/PoseWithCovarianceStamped.
 
     Args:
         covariance_ros: (6, 6) in ROS order (x, y, z, rot x, rot y, rot z), parent axes.
+        stamp_ns: the exact stamp [ns] (an answer carries its input's); None: ``stamp`` rounded.
     """
     msg = _T[POSE_WITH_COVARIANCE](
-        header=_Header(stamp=stamp_of(stamp), frame_id=frame_id),
+        header=_Header(stamp=stamp_of(stamp, stamp_ns), frame_id=frame_id),
         pose=_PoseWithCovariance(
             pose=_pose_msg(translation, quat_xyzw),
             covariance=np.asarray(covariance_ros, dtype=np.float64).reshape(36),
         ),
     )
     return bytes(TYPESTORE.serialize_cdr(msg, POSE_WITH_COVARIANCE))
+
+
+def encode_string(text: str) -> bytes:
+    """CDR bytes of a std_msgs/msg/String."""
+    return bytes(TYPESTORE.serialize_cdr(_T[STRING](data=text), STRING))
 
 
 def deserialize(raw: bytes | memoryview, typename: str) -> object:
@@ -160,7 +184,8 @@ def pose_from_msg(msg: object) -> PoseValue:
     if hasattr(pose, "pose"):  # Odometry / PoseWithCovarianceStamped
         pose = pose.pose
     t, q = _pose_values(pose)
-    return PoseValue(seconds_of(header.stamp), header.frame_id, t, q, getattr(msg, "child_frame_id", ""))
+    return PoseValue(seconds_of(header.stamp), header.frame_id, t, q, getattr(msg, "child_frame_id", ""),
+                     nanoseconds_of(header.stamp))
 
 
 def joints_from_msg(msg: object) -> JointValue:
@@ -169,6 +194,7 @@ def joints_from_msg(msg: object) -> JointValue:
         seconds_of(msg.header.stamp),  # type: ignore[attr-defined]
         tuple(msg.name),  # type: ignore[attr-defined]
         np.asarray(msg.position, dtype=float),  # type: ignore[attr-defined]
+        nanoseconds_of(msg.header.stamp),  # type: ignore[attr-defined]
     )
 
 

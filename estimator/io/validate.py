@@ -131,7 +131,7 @@ def check_pose(value: PoseValue, topic: str, report: InputReport, config: Valida
     if off > UNIT_QUIET:
         report.add(topic, stamp, Reason.QUATERNION_NORMALISED, f"|q| = {norm:.6f}, normalised")
     quat = np.array([q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm])
-    return PoseValue(stamp, value.frame_id, value.translation, quat, value.child_frame_id)
+    return PoseValue(stamp, value.frame_id, value.translation, quat, value.child_frame_id, value.stamp_ns)
 
 
 def check_joints(
@@ -193,7 +193,7 @@ def check_joints(
         return None
     if len(keep) == len(names):
         return value
-    return JointValue(stamp, tuple(names[i] for i in keep), np.array([positions[i] for i in keep]))
+    return JointValue(stamp, tuple(names[i] for i in keep), np.array([positions[i] for i in keep]), value.stamp_ns)
 
 
 def check_plane(

@@ -165,7 +165,7 @@ class PassThroughEstimator:
         self.poses += 1
         self._last_stamp = pose.stamp
         self._frame = pose.frame_id or self._frame
-        return FootprintEstimate(pose.stamp, self._frame, map_T_footprint, cov)
+        return FootprintEstimate(pose.stamp, self._frame, map_T_footprint, cov, stamp_ns=pose.stamp_ns)
 
     def covered(self, stamp: float) -> bool:
         """True when joint states up to a device stamp (on the device clock) have arrived.

@@ -12,7 +12,14 @@ Keys (the interface reference, docs/interface.md): inputs
 ``<prefix>/floor``; outputs ``<prefix>/footprint/pose``,
 ``<prefix>/calibration`` (latched: late joiners get the last value, through a
 ``zenoh.ext`` advanced subscriber with history or a plain ``get``) and
-``<prefix>/status`` (its fields: ``wire.status``).
+``<prefix>/status`` (its fields: ``wire.status``). Under the ``bridge`` and
+``rmw_zenoh`` profiles (``ros.profile``) the same streams are ROS topics
+instead, with rmw_zenoh's tokens and attachments (``wire.ros``): the daemon
+declares every input and output through a ``wire.ros.Wire``.
+
+Stamps: each footprint carries its device pose's header stamp exactly
+(integer nanoseconds, ``DevicePose.stamp_ns``), not the float seconds the
+estimators compute with.
 
 Log: every rejection and note is logged too, the first of each key and
 reason with its detail, then a count at most every ``wire.status.LOG_PERIOD``
@@ -54,6 +61,7 @@ from estimator.core.kinematics import RobotModel
 from estimator.core.plain import to_plain
 from estimator.core.samples import InputReport
 from estimator.io import messages as msgs
+from estimator.wire import ros
 from estimator.wire import zenoh_io as zio
 from estimator.wire.inputs import InputDecoder, StreamClocks, one_line
 from estimator.wire.state import (
@@ -132,24 +140,21 @@ class Daemon:
         robot_joints = frozenset(robot.joint_names) if isinstance(robot, RobotModel) else None
         self._decoder = InputDecoder(config.validation, robot_joints)  # on the Zenoh threads
         self._clocks = StreamClocks(config.validation)  # on the worker
-        self.subscribers: list[Any] = []
-        self.footprint_pub: Any = None
-        self.calibration_pub: zio.LatchedPublisher | None = None
-        self.status_pub: Any = None
+        self.wire: ros.Wire | None = None  # the streams' keys under ros.profile, made in declare()
+        self.footprint_pub: ros.Outlet | None = None
+        self.calibration_pub: ros.Outlet | None = None
+        self.status_pub: ros.Outlet | None = None
 
     # ---- setup / teardown
 
     def declare(self) -> None:
         """Publishers first (answers can go out as soon as inputs come in), then subscribers."""
-        z = self.zsession
-        self.footprint_pub = z.declare_publisher(
-            self.keys.footprint_pose, encoding=zio.cdr_encoding(msgs.POSE_WITH_COVARIANCE),
-            congestion_control=zenoh.CongestionControl.BLOCK, express=True,
-        )
-        self.calibration_pub = zio.LatchedPublisher(z, self.keys.calibration, zio.cdr_encoding(msgs.POSE_WITH_COVARIANCE))
-        self.status_pub = z.declare_publisher(self.keys.status, encoding=zio.JSON_ENCODING)
+        wire = self.wire = ros.Wire(self.zsession, self.keys, self.config.ros)
+        self.footprint_pub = wire.publisher(zio.FOOTPRINT_POSE, express=True)
+        self.calibration_pub = wire.publisher(zio.CALIBRATION)  # latched
+        self.status_pub = wire.publisher(zio.STATUS)
         for kind in zio.INPUT_KEYS:
-            self.subscribers.append(z.declare_subscriber(self.keys.key(kind), self._callback(kind)))
+            wire.subscriber(kind, self._callback(kind))
 
     def start_worker(self) -> None:
         """Start the one thread that calls the estimator."""
@@ -159,8 +164,8 @@ class Daemon:
 
     def undeclare_inputs(self) -> None:
         """Stop receiving (first thing at shutdown)."""
-        zio.close_quietly(*self.subscribers)
-        self.subscribers = []
+        if self.wire is not None:
+            self.wire.close_inputs()
 
     def stop_worker(self, timeout: float = 5.0) -> bool:
         """Stop the worker; True when it has ended (the estimator is then free to call)."""
@@ -171,16 +176,17 @@ class Daemon:
         return True
 
     def undeclare_outputs(self) -> None:
-        """Stop publishing (last thing before the session closes)."""
-        zio.close_quietly(self.footprint_pub, self.calibration_pub, self.status_pub)
+        """Stop publishing and leave the ROS graph (last thing before the session closes)."""
+        if self.wire is not None:
+            self.wire.close()
 
     # ---- Zenoh callbacks (Zenoh threads: decode, validate, enqueue; nothing more)
 
     def _callback(self, kind: str) -> Any:
-        def on_sample(sample: zenoh.Sample) -> None:
+        def on_sample(encoding: str, payload: bytes) -> None:
             t_recv = time.perf_counter()
             try:
-                value, report = self._decoder.decode(kind, str(sample.encoding), sample.payload.to_bytes())
+                value, report = self._decoder.decode(kind, encoding, payload)
                 self._accept(kind, value, report, t_recv)
             except Exception as exc:  # noqa: BLE001 - a callback must never raise into Zenoh
                 line = self.counts.count_internal_error(kind, one_line(exc))
@@ -271,23 +277,24 @@ class Daemon:
             self.counts.accepted[kind] += 1
         est = self.estimator
         if kind == zio.DEVICE_POSE:
-            pose = DevicePose(v.stamp, v.frame_id, poses.matrix_from_tq(v.translation, v.quat_xyzw), event)
+            pose = DevicePose(v.stamp, v.frame_id, poses.matrix_from_tq(v.translation, v.quat_xyzw), event, v.stamp_ns)
             if self._covered is not None and (self._held or not self._call("covered", self._covered, v.stamp)):
                 self._held.append((pose, item.t_recv))  # answered by _release_held, in order
                 return False
             return self._answer(pose, item.t_recv)
         elif kind == zio.JOINT_STATES:
-            self._call("on_joints", est.on_joints, JointSample(v.stamp, v.names, v.positions, event))
+            self._call("on_joints", est.on_joints, JointSample(v.stamp, v.names, v.positions, event, v.stamp_ns))
         elif kind == zio.ODOM:
             self._call("on_odom", est.on_odom, OdomSample(
-                v.stamp, v.frame_id, v.child_frame_id, poses.matrix_from_tq(v.translation, v.quat_xyzw), event))
+                v.stamp, v.frame_id, v.child_frame_id, poses.matrix_from_tq(v.translation, v.quat_xyzw), event,
+                v.stamp_ns))
         elif kind == zio.FLOOR:
             self._call("on_floor", est.on_floor, FloorSample(time.time(), v.coef))
         return False
 
     def _answer(self, pose: DevicePose, t_recv: float) -> bool:
         answer = self._call("on_device_pose", self.estimator.on_device_pose, pose)
-        return False if answer is None else self._publish_footprint(answer, t_recv)
+        return False if answer is None else self._publish_footprint(answer, t_recv, pose)
 
     def _release_held(self, everything: bool = False) -> bool:
         """Answer the held device poses whose joint states came, or that waited ``hold_back``."""
@@ -307,17 +314,21 @@ class Daemon:
             changed |= self._answer(pose, t_recv)
         return changed
 
-    def _publish_footprint(self, answer: FootprintEstimate, t_recv: float) -> bool:
+    def _publish_footprint(self, answer: FootprintEstimate, t_recv: float, pose: DevicePose) -> bool:
         try:
             map_T_footprint = np.asarray(answer.map_T_footprint, dtype=float)
             cov = np.asarray(answer.covariance_ros, dtype=float).reshape(6, 6)
             if not (np.isfinite(map_T_footprint).all() and np.isfinite(cov).all()):
                 raise ValueError("map_T_footprint or its covariance not finite")
             t, q = poses.tq_from_matrix(map_T_footprint)
-            payload = msgs.encode_pose_with_covariance(answer.stamp, answer.frame_id, t, q, cov)
+            stamp_ns = answer.stamp_ns
+            if stamp_ns is None and answer.stamp == pose.stamp:
+                stamp_ns = pose.stamp_ns  # the answer to this pose: its exact stamp
+            payload = msgs.encode_pose_with_covariance(answer.stamp, answer.frame_id, t, q, cov, stamp_ns=stamp_ns)
         except Exception as exc:  # noqa: BLE001 - a bad answer is the estimator's error
             self.counts.count_estimator_error("on_device_pose", f"on_device_pose: bad answer: {exc}")
             return False
+        assert self.footprint_pub is not None
         self.footprint_pub.put(payload)
         latency = time.perf_counter() - t_recv
         with self._lock:
@@ -380,7 +391,8 @@ class Daemon:
         with self._lock:
             self.counts.outputs[zio.STATUS] += 1
         status = self.status()
-        self.status_pub.put(json.dumps(status, separators=(",", ":")).encode())
+        assert self.wire is not None and self.status_pub is not None
+        self.status_pub.put(self.wire.encode_status(json.dumps(status, separators=(",", ":"))))
         return status
 
     def take_pending_state(self) -> dict[str, Any] | None:
@@ -497,7 +509,12 @@ def _serve(config: Config, estimator: Estimator, keys: zio.Keys, path: Path | No
         daemon.restore_state()
         daemon.declare()
         daemon.start_worker()
-        log.info("slamcal daemon up on %s/** (%s)", keys.prefix, type(estimator).__name__)
+        if config.ros.profile == ros.SLAMCAL:
+            log.info("slamcal daemon up on %s/** (%s)", keys.prefix, type(estimator).__name__)
+        else:
+            log.info("slamcal daemon up: ROS 2 profile %s, node %s, domain %d (%s)", config.ros.profile,
+                     ros.fully_qualified(config.ros.namespace, ros.NODE), config.ros.domain_id,
+                     type(estimator).__name__)
         if ready is not None:
             ready.set()
         period = config.daemon

@@ -26,10 +26,12 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import socket
 import threading
 from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 import zenoh.ext
@@ -218,26 +220,181 @@ def zenoh_config(
 ) -> zenoh.Config:
     """A zenoh.Config from the config's ``zenoh`` section plus CLI endpoints.
 
-    Timestamping is on: the late-joiner publishers need it.
+    With ``zenoh.config_file`` the Zenoh JSON5 file is loaded first (TLS,
+    authentication, access control, anything Zenoh takes); the section goes
+    on top: its endpoints and the CLI's are added to the file's, its ``mode``
+    and ``multicast_scouting`` replace the file's only when they differ from
+    slamcal's defaults (``client``; ``false``), so a file that sets them
+    keeps them. Timestamping is on: the late-joiner publishers need it.
+
+    Raises:
+        ConfigError: an unknown mode, a malformed endpoint, or a config file
+            that is missing or that Zenoh refuses (naming the file and the
+            key; never quoting the file, which may hold a password).
     """
     config = config or ZenohConfig()
     if config.mode not in ("peer", "client"):
         raise ConfigError(f"zenoh.mode: expected 'peer' or 'client', got {config.mode!r}")
-    connect_eps = list(dict.fromkeys([*config.connect, *connect]))
-    listen_eps = list(dict.fromkeys([*config.listen, *listen]))
-    for ep in [*connect_eps, *listen_eps]:
+    for ep in [*config.connect, *connect, *config.listen, *listen]:
         if not isinstance(ep, str) or "/" not in ep:
             raise ConfigError(f"zenoh endpoint {ep!r}: expected <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
-    conf = zenoh.Config()
+    if config.config_file is None:
+        conf = zenoh.Config()
+        mode = config.mode
+        file_connect: list[str] = []
+        file_listen: list[str] = []
+        settings = {"mode": config.mode, "scouting/multicast/enabled": bool(config.multicast_scouting)}
+    else:
+        conf = load_config_file(config.config_file)
+        mode = str(json.loads(conf.get_json("mode"))) if config.mode == "peer" else config.mode
+        file_connect = _file_endpoints(conf, "connect/endpoints", mode)
+        file_listen = _file_endpoints(conf, "listen/endpoints", mode)
+        settings = {}
+        if config.mode != "peer":
+            settings["mode"] = config.mode
+        if not config.multicast_scouting:
+            settings["scouting/multicast/enabled"] = False
+    connect_eps = list(dict.fromkeys([*file_connect, *config.connect, *connect]))
+    listen_eps = list(dict.fromkeys([*file_listen, *config.listen, *listen]))
+    if config.config_file is None or connect_eps != file_connect:
+        settings["connect/endpoints"] = connect_eps
+    if config.config_file is None or listen_eps != file_listen:
+        settings["listen/endpoints"] = listen_eps
+    settings["timestamping/enabled"] = True
     try:
-        conf.insert_json5("mode", json.dumps(config.mode))
-        conf.insert_json5("connect/endpoints", json.dumps(connect_eps))
-        conf.insert_json5("listen/endpoints", json.dumps(listen_eps))
-        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(config.multicast_scouting)))
-        conf.insert_json5("timestamping/enabled", "true")
+        for key, value in settings.items():
+            conf.insert_json5(key, json.dumps(value))
     except zenoh.ZError as exc:
-        raise ConfigError(f"zenoh config: {' '.join(str(exc).split())[:200]}") from None
+        where = f"zenoh config {config.config_file}" if config.config_file else "zenoh config"
+        raise ConfigError(f"{where}: {' '.join(str(exc).split())[:200]}") from None
     return conf
+
+
+def _file_endpoints(conf: zenoh.Config, key: str, mode: str) -> list[str]:
+    """A config file's endpoints (a list, or the list of ``mode`` in a per-mode mapping)."""
+    value = json.loads(conf.get_json(key))
+    if isinstance(value, dict):
+        value = value.get(mode, [])
+    return [str(v) for v in value] if isinstance(value, list) else []
+
+
+def load_config_file(path: str | Path) -> zenoh.Config:
+    """A Zenoh JSON5 config file, read by Zenoh.
+
+    Raises:
+        ConfigError: the file is missing, or Zenoh refuses it: one line naming
+            the file, the key (found from the position Zenoh reports) and what
+            is wrong, without quoting the file's text or values (it may hold a
+            password).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"zenoh config {path}: file not found")
+    try:
+        return zenoh.Config.from_file(str(path))
+    except zenoh.ZError as exc:
+        raise ConfigError(f"zenoh config {path}: {_config_file_problem(path, str(exc))}") from None
+
+
+_MSG = re.compile(r'msg: "((?:[^"\\]|\\.)*)"')
+_LOCATION = re.compile(r"line: (\d+), column: (\d+)")
+_SYNTAX_AT = re.compile(r"-->\s*(\d+):(\d+)")
+_SYNTAX_WHAT = re.compile(r"^\s*=\s*(.+?)\s*(?: at \S+:\d+\.?)?$", re.MULTILINE)
+_VALUE = re.compile(r'(invalid (?:type|value|length): [a-z0-9 ]+?) (?:"(?:[^"\\]|\\.)*"|`[^`]*`|[^,\s]+)(?=,|$)')
+_VARIANT = re.compile(r"unknown variant `[^`]*`")
+
+
+def _config_file_problem(path: Path, error: str) -> str:
+    """What Zenoh found wrong in a config file, as ``key <k> (line L, column C): <what>``, values left out."""
+    line = column = None
+    m = _MSG.search(error)
+    if m:
+        what = m.group(1).replace('\\"', '"')
+        at = _LOCATION.search(error)
+        if at:
+            line, column = int(at.group(1)), int(at.group(2))
+    elif _SYNTAX_AT.search(error):
+        at = _SYNTAX_AT.search(error)
+        assert at is not None
+        line, column = int(at.group(1)), int(at.group(2))
+        said = _SYNTAX_WHAT.findall(error)
+        what = f"not valid JSON5 ({said[-1]})" if said else "not valid JSON5"
+    else:  # no position (an I/O error): the first line, which quotes nothing of the file
+        what = error.splitlines()[0].split(" at /")[0] if error else "refused"
+    what = _VARIANT.sub("unknown variant", _VALUE.sub(r"\1", what))
+    if line is None:
+        return what[:300]
+    try:
+        key = config_key_at(path.read_text(errors="replace"), line, column or 1)
+    except OSError:
+        key = None
+    place = f"line {line}, column {column}"
+    return (f"key {key} ({place}): {what}" if key else f"{place}: {what}")[:300]
+
+
+def config_key_at(text: str, line: int, column: int) -> str | None:
+    """The key path (``a/b/c``) of the JSON5 value or key at a 1-based line and column, or None.
+
+    A small scan of JSON5's structure (objects, arrays, quoted and bare keys,
+    strings, comments), enough to name the key Zenoh complains about.
+    """
+    lines = text.split("\n")
+    if not 1 <= line <= len(lines):
+        return None
+    stop = sum(len(x) + 1 for x in lines[: line - 1]) + max(column - 1, 0)
+    stack: list[list[str | None]] = []  # per open object: [its current key]; per array: [None]
+    arrays: list[bool] = []
+    i, n = 0, len(text)
+    last_token: str | None = None
+    while i < n:
+        c = text[i]
+        if c in " \t\r\n,":
+            i += 1
+            continue
+        if text.startswith("//", i):
+            i = text.find("\n", i)
+            i = n if i < 0 else i
+            continue
+        if text.startswith("/*", i):
+            i = text.find("*/", i + 2)
+            i = n if i < 0 else i + 2
+            continue
+        start = i
+        if c in "{[":
+            stack.append([None])
+            arrays.append(c == "[")
+            i += 1
+        elif c in "}]":
+            if stack:
+                stack.pop()
+                arrays.pop()
+            i += 1
+        elif c == ":":
+            if stack and not arrays[-1] and last_token is not None:
+                stack[-1][0] = last_token
+            i += 1
+        elif c in "\"'":
+            j = i + 1
+            while j < n and text[j] != c:
+                j += 2 if text[j] == "\\" else 1
+            last_token = text[i + 1:j]
+            i = j + 1
+        else:
+            j = i
+            while j < n and text[j] not in " \t\r\n,:{}[]\"'/":
+                j += 1
+            last_token = text[i:j] if j > i else None
+            i = max(j, i + 1)
+        if start >= stop:
+            # The error is at this token: a key (followed by ':') names itself.
+            rest = text[i:].lstrip()
+            keys = [k for frame, arr in zip(stack, arrays) if not arr for k in frame if k]
+            if c not in "{}[]:" and rest.startswith(":") and (not stack or not arrays[-1]):
+                keys = [k for frame, arr in zip(stack[:-1], arrays[:-1]) if not arr for k in frame if k]
+                keys.append(last_token or "")
+            return "/".join(keys) or None
+    keys = [k for frame, arr in zip(stack, arrays) if not arr for k in frame if k]
+    return "/".join(keys) or None
 
 
 def open_session(
@@ -298,16 +455,22 @@ class LatchedPublisher:
         session: an open session (with timestamping on, as ``open_session`` sets).
         key: the full key.
         encoding: the payloads' encoding.
+        heartbeat: seconds between sporadic heartbeats (the last sequence number,
+            sent when it changed) so that advanced subscribers with recovery
+            notice a lost last sample; None: none.
     """
 
-    def __init__(self, session: zenoh.Session, key: str, encoding: zenoh.Encoding) -> None:
+    def __init__(self, session: zenoh.Session, key: str, encoding: zenoh.Encoding,
+                 heartbeat: float | None = None) -> None:
         self.key = key
         self.encoding = encoding
         self._lock = threading.Lock()
         self._last: bytes | None = None
         self._last_attachment: bytes | None = None
+        miss = None if heartbeat is None else zenoh.ext.MissDetectionConfig(sporadic_heartbeat=heartbeat)
         self._publisher = zenoh.ext.declare_advanced_publisher(
-            session, key, encoding=encoding, cache=zenoh.ext.CacheConfig(1), publisher_detection=True
+            session, key, encoding=encoding, cache=zenoh.ext.CacheConfig(1), publisher_detection=True,
+            sample_miss_detection=miss,
         )
         self._queryable = session.declare_queryable(key, self._on_query, complete=True)
 
