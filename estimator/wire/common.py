@@ -1,7 +1,9 @@
 """What the Zenoh commands share: the common options, and the config, keys and session they name.
 
 ``slamcal run``, ``replay``, ``record`` and ``echo`` take ``--config``,
-``--prefix``, ``--connect``, ``--listen`` and ``--no-multicast``; SIGINT and
+``--prefix``, ``--connect``, ``--listen``, ``--no-multicast``,
+``--zenoh-config`` (a Zenoh JSON5 file, the config's ``zenoh.config_file``)
+and ``--ros-profile`` (``ros.profile``: which keys, ``wire.ros``); SIGINT and
 SIGTERM stop each of them cleanly.
 """
 
@@ -15,7 +17,8 @@ from pathlib import Path
 
 import zenoh
 
-from estimator.config import Config
+from estimator.config import ROS_PROFILES, Config
+from estimator.wire import ros
 from estimator.wire import zenoh_io as zio
 
 
@@ -29,14 +32,26 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Zenoh endpoint to listen on (repeatable)")
     parser.add_argument("--no-multicast", action="store_true",
                         help="no multicast scouting (only the explicit endpoints)")
+    parser.add_argument("--zenoh-config", type=Path, metavar="FILE",
+                        help="a Zenoh JSON5 config file (TLS, authentication, access control, ...), loaded first; "
+                             "the zenoh section and --connect/--listen go on top (default: zenoh.config_file)")
+    parser.add_argument("--ros-profile", choices=ROS_PROFILES,
+                        help="the keys: slamcal (<prefix>/...), bridge (zenoh-bridge-ros2dds: <namespace>/<topic>) "
+                             "or rmw_zenoh (ROS 2's Zenoh middleware: its keys, graph tokens and attachments; "
+                             "default: ros.profile)")
 
 
 def config_from_args(args: argparse.Namespace) -> Config:
-    """The config named by --config (or the defaults), with --no-multicast applied."""
+    """The config named by --config (or the defaults), with --no-multicast, --zenoh-config, --ros-profile applied."""
     config = Config.from_yaml(args.config) if getattr(args, "config", None) else Config()
+    zenoh_section = config.zenoh
     if getattr(args, "no_multicast", False):
-        config = dataclasses.replace(config, zenoh=dataclasses.replace(config.zenoh, multicast_scouting=False))
-    return config
+        zenoh_section = dataclasses.replace(zenoh_section, multicast_scouting=False)
+    if getattr(args, "zenoh_config", None) is not None:
+        zenoh_section = dataclasses.replace(zenoh_section, config_file=Path(args.zenoh_config))
+    if getattr(args, "ros_profile", None) is not None:
+        config = dataclasses.replace(config, ros=dataclasses.replace(config.ros, profile=args.ros_profile))
+    return dataclasses.replace(config, zenoh=zenoh_section)
 
 
 def keys_from_args(args: argparse.Namespace, config: Config) -> zio.Keys:
@@ -47,8 +62,13 @@ def keys_from_args(args: argparse.Namespace, config: Config) -> zio.Keys:
 
 
 def open_from_args(args: argparse.Namespace, config: Config) -> zenoh.Session:
-    """A Zenoh session from the config's zenoh section plus --connect/--listen."""
+    """A Zenoh session from the config's zenoh section (and its config file) plus --connect/--listen."""
     return zio.open_session(config.zenoh, args.connect, args.listen)
+
+
+def wire_for(zsession: zenoh.Session, keys: zio.Keys, config: Config, node: str) -> ros.Wire:
+    """The streams' keys under the config's ROS profile, for a tool whose ROS node (rmw_zenoh) is ``node``."""
+    return ros.Wire(zsession, keys, config.ros, node=node, topics=config.topics)
 
 
 def install_stop_handlers(stop: threading.Event) -> None:
@@ -63,4 +83,5 @@ def install_stop_handlers(stop: threading.Event) -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
-__all__ = ["add_common_arguments", "config_from_args", "install_stop_handlers", "keys_from_args", "open_from_args"]
+__all__ = ["add_common_arguments", "config_from_args", "install_stop_handlers", "keys_from_args", "open_from_args",
+           "wire_for"]

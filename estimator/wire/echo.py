@@ -2,7 +2,11 @@
 
 Each message is a YAML flow mapping on one line (stamp, frame, pose, ...);
 JSON (the status) and text as they are. The last value of a latched key (the
-calibration) comes at once.
+calibration) comes at once. Under the ``bridge`` and ``rmw_zenoh`` profiles
+(``ros.profile``) KEY names a ROS topic instead: one of slamcal's streams
+(``footprint/pose``, ``status``: its ``ros.topics`` name), an absolute topic
+(``/tf``), or a topic under ``ros.namespace`` (``tf``, ``'**'``); under
+rmw_zenoh the type comes from each sample's key.
 """
 
 from __future__ import annotations
@@ -20,8 +24,10 @@ import numpy as np
 import zenoh
 import zenoh.ext
 
+from estimator.config import RosConfig
 from estimator.errors import ConfigError
 from estimator.io import messages as msgs
+from estimator.wire import ros as rosw
 from estimator.wire import zenoh_io as zio
 from estimator.wire.common import (
     add_common_arguments,
@@ -85,6 +91,14 @@ def format_message(typename: str | None, payload: bytes, encoding: str = "") -> 
                 f"position: {_vec(m.position)}}}")
     if typename == msgs.PLANE:
         return f"{{coef: {_vec(m.coef)}}}"
+    if typename == msgs.TF_MESSAGE:
+        parts = []
+        for x in m.transforms:
+            tr, rot = x.transform.translation, x.transform.rotation
+            parts.append(f"{{stamp: {_stamp(x.header.stamp)}, frame: {json.dumps(x.header.frame_id)}, "
+                         f"child: {json.dumps(x.child_frame_id)}, translation: {_vec([tr.x, tr.y, tr.z])}, "
+                         f"quat_xyzw: {_vec([rot.x, rot.y, rot.z, rot.w])}}}")
+        return f"{{transforms: [{', '.join(parts)}]}}"
     if typename == STRING:
         return " ".join(m.data.split()) if m.data.lstrip().startswith("{") else json.dumps(m.data)
     return f"{{type: {typename}, bytes: {len(payload)}}}"
@@ -100,6 +114,7 @@ def echo(
     timeout: float | None = None,
     stop: threading.Event | None = None,
     ready: threading.Event | None = None,
+    ros: RosConfig | None = None,
 ) -> int:
     """Hand one formatted line per message on ``key`` to ``sink``; the number of messages.
 
@@ -107,17 +122,35 @@ def echo(
     advanced subscriber with history).
 
     Args:
+        zsession: an open Zenoh session.
         key: relative to the prefix (``footprint/pose``), or a full key under it;
-            wildcards allowed (then each line starts with the relative key).
+            wildcards allowed (then each line starts with the relative key). Under
+            a ROS profile: a stream's name, an absolute ROS topic or one under the
+            namespace (wildcards allowed; then each line starts with the topic).
+        keys: the prefix.
+        sink: takes each line.
         count: stop after this many messages (0: no limit).
         timeout: stop after this long [s] (None: no limit).
+        stop: set it to end.
+        ready: set once subscribed.
+        ros: the ``ros`` config section (its profile names the keys).
     """
-    key = key.strip("/")
-    full = key if key == keys.prefix or key.startswith(keys.prefix + "/") else keys.key(key)
+    profile = rosw.Profile(keys, ros)
+    if profile.ros_profile:
+        stream = key.strip("/")
+        if stream in rosw.STREAMS and not key.startswith("/"):
+            topic = profile.topic(stream)
+        else:
+            topic = key if key.startswith("/") else rosw.fully_qualified(profile.namespace, key)
+        full = profile.topic_pattern(topic)
+    else:
+        key = key.strip("/")
+        full = key if key == keys.prefix or key.startswith(keys.prefix + "/") else keys.key(key)
     try:
         zenoh.KeyExpr(full)
     except zenoh.ZError as exc:
-        raise ConfigError(f"key {full!r}: not a valid Zenoh key expression: {' '.join(str(exc).split())[:100]}") from None
+        problem = " ".join(str(exc).split())[:100]
+        raise ConfigError(f"key {full!r}: not a valid Zenoh key expression: {problem}") from None
     wildcard = "*" in full
     stop = stop or threading.Event()
     lines: queue.SimpleQueue[tuple[str, bytes, str]] = queue.SimpleQueue()
@@ -139,12 +172,11 @@ def echo(
                 got_key, payload, encoding = lines.get(timeout=wait)
             except queue.Empty:
                 continue
-            relative = keys.relative(got_key) or got_key
-            typename = zio.type_from_encoding(encoding)
-            if typename is None and (zio.is_cdr(encoding) or encoding.startswith("zenoh/bytes")):
-                typename = zio.KEY_TYPES.get(relative)
+            name, typename = profile.received(got_key, encoding)
+            if not profile.ros_profile:
+                name = keys.relative(got_key) or got_key
             line = format_message(typename, payload, encoding)
-            sink(f"{relative}: {line}" if wildcard else line)
+            sink(f"{name}: {line}" if wildcard else line)
             n += 1
     finally:
         zio.close_quietly(sub)
@@ -153,7 +185,8 @@ def echo(
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``slamcal echo``."""
-    parser.add_argument("key", help="key relative to the prefix, e.g. footprint/pose, status, '**'")
+    parser.add_argument("key", help="key relative to the prefix, e.g. footprint/pose, status, '**'; under a ROS "
+                                    "profile a stream (footprint/pose), a ROS topic (/tf) or one under the namespace")
     add_common_arguments(parser)
     parser.add_argument("--count", type=int, default=0, metavar="N", help="stop after N messages")
     parser.add_argument("--timeout", type=float, default=None, metavar="S", help="stop after S seconds")
@@ -168,7 +201,7 @@ def main(args: argparse.Namespace) -> int:
     zsession = open_from_args(args, config)
     try:
         echo(zsession, args.key, keys, lambda line: print(line, flush=True), count=args.count,
-             timeout=args.timeout, stop=stop)
+             timeout=args.timeout, stop=stop, ros=config.ros)
     finally:
         zio.close_quietly(zsession)
     return 0

@@ -10,6 +10,13 @@ one lives in ``<out>/.partial/``. A recording killed with SIGKILL is
 therefore a readable session up to its last finished split; rosbags' MCAP
 reader needs the file's footer (it can scan a file without a summary, not one
 without a footer), so the open split itself is lost.
+
+Under the ``bridge`` and ``rmw_zenoh`` profiles (``ros.profile``) it records
+every topic instead: under ``ros.namespace`` (bridge keys) or in
+``ros.domain_id`` (rmw_zenoh data keys, the type read from the key, so the
+robot's own ROS 2 traffic is recorded as it is published); slamcal's streams
+are written under the session's topic names (``topics.*``, ``/footprint/pose``,
+...), any other topic under its ROS name (``wire.ros``).
 """
 
 from __future__ import annotations
@@ -26,10 +33,11 @@ from typing import Any
 
 import zenoh
 
-from estimator.config import TopicsConfig
+from estimator.config import RosConfig, TopicsConfig
 from estimator.errors import ConfigError, SessionError
 from estimator.io import messages as msgs
 from estimator.io.bags import SplitBagWriter
+from estimator.wire import ros as rosw
 from estimator.wire import zenoh_io as zio
 from estimator.wire.common import (
     add_common_arguments,
@@ -41,7 +49,7 @@ from estimator.wire.common import (
 
 log = logging.getLogger(__name__)
 
-STRING = "std_msgs/msg/String"  # the ROS type JSON and text samples are written as
+STRING = msgs.STRING  # the ROS type JSON and text samples are written as
 
 
 @dataclass
@@ -49,8 +57,8 @@ class RecordResult:
     """What a recording wrote."""
 
     path: Path
-    counts: dict[str, int] = field(default_factory=dict)  # relative key -> messages written
-    skipped: dict[str, int] = field(default_factory=dict)  # relative key -> messages not storable
+    counts: dict[str, int] = field(default_factory=dict)  # relative key (ROS profiles: topic) -> messages written
+    skipped: dict[str, int] = field(default_factory=dict)  # relative key (ROS profiles: topic) -> not storable
     files: int = 0
 
 
@@ -67,13 +75,15 @@ class Recorder:
         keys: the prefix.
         topics: the config's topic names (the inputs are written under them).
         split_every: seconds per storage file (see ``io.bags.SplitBagWriter``).
+        ros: the ``ros`` config section: its profile names the keys (default: the slamcal profile).
     """
 
     def __init__(self, zsession: zenoh.Session, out: str | Path, keys: zio.Keys,
-                 topics: TopicsConfig | None = None, split_every: float = 5.0) -> None:
+                 topics: TopicsConfig | None = None, split_every: float = 5.0, ros: RosConfig | None = None) -> None:
         self.zsession = zsession
         self.keys = keys
         self.topics = topics or TopicsConfig()
+        self.profile = rosw.Profile(keys, ros, topics=self.topics)
         self.writer = SplitBagWriter(out, split_every)
         self.counts: Counter[str] = Counter()
         self.skipped: Counter[str] = Counter()
@@ -85,7 +95,7 @@ class Recorder:
     def start(self) -> None:
         """Start the writer thread and subscribe."""
         self._thread.start()
-        self._subscriber = self.zsession.declare_subscriber(self.keys.all, self._on_sample)
+        self._subscriber = self.zsession.declare_subscriber(self.profile.everything, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # On a Zenoh thread: copy out and hand over, nothing else.
@@ -109,6 +119,9 @@ class Recorder:
             self._error = exc
 
     def _write(self, key: str, payload: bytes, encoding: str, t_ns: int) -> None:
+        if self.profile.ros_profile:
+            self._write_topic(key, payload, encoding, t_ns)
+            return
         relative = self.keys.relative(key) or key
         msgtype = zio.type_from_encoding(encoding)
         raw = payload
@@ -130,6 +143,17 @@ class Recorder:
             return
         self.writer.write(zio.relative_to_topic(relative, self.topics), msgtype, t_ns, raw)
         self.counts[relative] += 1
+
+    def _write_topic(self, key: str, payload: bytes, encoding: str, t_ns: int) -> None:
+        """A sample on a ROS profile's key: its ROS type from the key (rmw_zenoh), the encoding or the stream."""
+        topic, msgtype = self.profile.describe(key, encoding)
+        if msgtype is None or msgtype not in msgs.TYPESTORE.types:
+            self.skipped[topic] += 1
+            if self.skipped[topic] == 1:
+                log.warning("record: %s: no ROS type known for it (encoding %r); not written", key, encoding)
+            return
+        self.writer.write(topic, msgtype, t_ns, payload)
+        self.counts[topic] += 1
 
     def stop(self) -> RecordResult:
         """Unsubscribe, write what is queued, finish the session."""
@@ -154,15 +178,23 @@ def record(
     stop: threading.Event | None = None,
     split_every: float = 5.0,
     ready: threading.Event | None = None,
+    ros: RosConfig | None = None,
 ) -> RecordResult:
-    """Record ``<prefix>/**`` to a rosbag2 MCAP session until ``stop`` or ``duration``.
+    """Record ``<prefix>/**`` (or a ROS profile's topics) to a rosbag2 MCAP session until ``stop`` or ``duration``.
 
     Args:
+        zsession: an open Zenoh session.
+        out: the session folder to create.
+        keys: the prefix.
+        topics: the config's topic names (the inputs are written under them).
         duration: seconds to record; None = until ``stop`` is set.
+        stop: set it to end the recording.
+        split_every: seconds per storage file.
         ready: set once subscribed.
+        ros: the ``ros`` config section (its profile names the keys).
     """
     stop = stop or threading.Event()
-    recorder = Recorder(zsession, out, keys, topics, split_every)
+    recorder = Recorder(zsession, out, keys, topics, split_every, ros)
     recorder.start()
     if ready is not None:
         ready.set()
@@ -195,13 +227,14 @@ def main(args: argparse.Namespace) -> int:
     zsession = open_from_args(args, config)
     try:
         result = record(zsession, args.out, keys, topics=config.topics, duration=args.duration, stop=stop,
-                        split_every=args.split)
+                        split_every=args.split, ros=config.ros)
     finally:
         zio.close_quietly(zsession)
-    for relative, n in sorted(result.counts.items()):
-        print(f"{keys.key(relative)}: {n}")
-    for relative, n in sorted(result.skipped.items()):
-        print(f"{keys.key(relative)}: {n} not written (no ROS type)")
+    named = keys.key if config.ros.profile == rosw.SLAMCAL else str
+    for name, n in sorted(result.counts.items()):
+        print(f"{named(name)}: {n}")
+    for name, n in sorted(result.skipped.items()):
+        print(f"{named(name)}: {n} not written (no ROS type)")
     print(f"total: {sum(result.counts.values())} messages in {result.path}")
     return 0
 

@@ -4,7 +4,11 @@ A bag's messages (rosbag2 MCAP or SQLite3, ROS 1) are published on the
 interface's keys (the interface reference, docs/interface.md): raw CDR bytes,
 encoding ``application/cdr;<type>``, in log-time order. The config's topic
 names map to the input keys, any other topic ``/a/b`` to ``<prefix>/a/b``;
-the daemon's outputs are skipped unless asked for.
+the daemon's outputs are skipped unless asked for. Under the ``bridge`` and
+``rmw_zenoh`` profiles (``ros.profile``) each topic goes to its ROS topic
+(slamcal's streams to ``ros.topics``, any other under ``ros.namespace``), as
+a ROS node ``slamcal_replay`` would publish it under rmw_zenoh (graph tokens,
+an attachment on every sample; ``wire.ros``).
 """
 
 from __future__ import annotations
@@ -22,9 +26,10 @@ from typing import Any
 import zenoh
 from rosbags.highlevel import AnyReader
 
-from estimator.config import TopicsConfig
+from estimator.config import RosConfig, TopicsConfig
 from estimator.errors import ConfigError, SessionError
 from estimator.io import messages as msgs
+from estimator.wire import ros as rosw
 from estimator.wire import zenoh_io as zio
 from estimator.wire.common import (
     add_common_arguments,
@@ -41,7 +46,7 @@ log = logging.getLogger(__name__)
 class ReplayResult:
     """What a replay published."""
 
-    counts: dict[str, int] = field(default_factory=dict)  # relative key -> messages
+    counts: dict[str, int] = field(default_factory=dict)  # relative key (ROS profiles: ROS topic) -> messages
     skipped: dict[str, int] = field(default_factory=dict)  # topic -> messages not published
     duration: float = 0.0  # s of wall time spent publishing
     matched: bool = True  # every publisher had a subscriber before the first message
@@ -59,6 +64,7 @@ def replay(
     wait_subscribers: float = 0.0,
     stop: threading.Event | None = None,
     progress_period: float = 5.0,
+    ros: RosConfig | None = None,
 ) -> ReplayResult:
     """Publish a session's messages on their keys with the session's timing.
 
@@ -75,6 +81,8 @@ def replay(
         wait_subscribers: wait up to this long [s] until every publisher has a
             subscriber before starting.
         stop: set to end early.
+        progress_period: seconds between progress log lines.
+        ros: the ``ros`` config section: its profile names the keys (default: the slamcal profile).
 
     Raises:
         SessionError: the session cannot be read.
@@ -90,10 +98,14 @@ def replay(
         reader.open()
     except Exception as exc:  # noqa: BLE001 - rosbags raises many kinds
         raise SessionError(f"{path}: cannot read the session: {' '.join(str(exc).split())[:200]}") from None
-    publishers: dict[str, zenoh.Publisher] = {}
+    publishers: dict[str, Any] = {}  # key -> zenoh.Publisher (slamcal profile) or wire.ros.Outlet
+    wire = None
+    if ros is not None and ros.profile != rosw.SLAMCAL:
+        wire = rosw.Wire(zsession, keys, ros, node="slamcal_replay", topics=topics)
     try:
         conns = []
-        routes: dict[tuple[str, str], tuple[Any, zenoh.Encoding | None, str]] = {}  # (topic, type) -> (publisher, encoding, key)
+        # (topic, type) -> (publisher, encoding for a second type on its key, name in the counts)
+        routes: dict[tuple[str, str], tuple[Any, zenoh.Encoding | None, str]] = {}
         for conn in reader.connections:
             relative = zio.topic_to_relative(conn.topic, topics)
             wanted = (only_set is None or conn.topic in only_set) and (
@@ -104,22 +116,29 @@ def replay(
                 continue
             conns.append(conn)
             encoding: zenoh.Encoding | None = None
-            if relative not in publishers:
-                publishers[relative] = zsession.declare_publisher(
-                    keys.key(relative),
-                    encoding=zio.cdr_encoding(conn.msgtype),
-                    congestion_control=zenoh.CongestionControl.BLOCK,
-                    reliability=zenoh.Reliability.RELIABLE,
-                )
-            elif str(publishers[relative].encoding) != str(zio.cdr_encoding(conn.msgtype)):
+            if wire is None:
+                name = key = relative
+                if key not in publishers:
+                    publishers[key] = zsession.declare_publisher(
+                        keys.key(relative),
+                        encoding=zio.cdr_encoding(conn.msgtype),
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                        reliability=zenoh.Reliability.RELIABLE,
+                    )
+            else:
+                name = wire.ros_topic_of(conn.topic)
+                key = wire.topic_key(name, conn.msgtype)
+                if key not in publishers:
+                    publishers[key] = wire.topic_publisher(name, conn.msgtype)
+            if str(publishers[key].encoding) != str(zio.cdr_encoding(conn.msgtype)):
                 encoding = zio.cdr_encoding(conn.msgtype)  # a second type on the same key
-            routes[(conn.topic, conn.msgtype)] = (publishers[relative], encoding, relative)
+            routes[(conn.topic, conn.msgtype)] = (publishers[key], encoding, name)
         if wait_subscribers > 0 and publishers:
             result.matched = _wait_matching(publishers.values(), wait_subscribers, stop)
             if not result.matched:
-                missing = [k for k, p in publishers.items() if not p.matching_status.matching]
+                missing = [k for k, p in publishers.items() if not _matching(p)]
                 log.warning("replay: no subscriber after %.1f s on %s; publishing anyway", wait_subscribers,
-                            ", ".join(keys.key(k) for k in missing))
+                            ", ".join(keys.key(k) if wire is None else k for k in missing))
         if not conns:
             log.warning("replay: %s has no topic to publish", path)
             return result
@@ -156,17 +175,25 @@ def replay(
         return result
     finally:
         zio.close_quietly(*publishers.values())
+        if wire is not None:
+            wire.close()
         try:
             reader.close()
         except Exception:  # noqa: BLE001
             pass
 
 
+def _matching(publisher: Any) -> bool:
+    if isinstance(publisher, rosw.Outlet):
+        return publisher.matching
+    return bool(publisher.matching_status.matching)
+
+
 def _wait_matching(publishers: Iterable[Any], timeout: float, stop: threading.Event) -> bool:
     publishers = list(publishers)
     deadline = time.monotonic() + timeout
     while True:
-        if all(p.matching_status.matching for p in publishers):
+        if all(_matching(p) for p in publishers):
             return True
         if time.monotonic() >= deadline or stop.wait(0.01):
             return False
@@ -196,11 +223,12 @@ def main(args: argparse.Namespace) -> int:
     zsession = open_from_args(args, config)
     try:
         result = replay(args.session, keys, args.rate, zsession, topics=config.topics, only=args.topics,
-                        include_outputs=args.include_outputs, wait_subscribers=args.wait_subscribers, stop=stop)
+                        include_outputs=args.include_outputs, wait_subscribers=args.wait_subscribers, stop=stop,
+                        ros=config.ros)
     finally:
         zio.close_quietly(zsession)
-    for relative, n in sorted(result.counts.items()):
-        print(f"{keys.key(relative)}: {n}")
+    for name, n in sorted(result.counts.items()):
+        print(f"{keys.key(name) if config.ros.profile == rosw.SLAMCAL else name}: {n}")
     print(f"total: {sum(result.counts.values())} messages in {result.duration:.2f} s")
     return 0
 

@@ -228,6 +228,11 @@ class Outlet:
             self._inner.put(payload, attachment=attachment, encoding=encoding)
 
     @property
+    def encoding(self) -> zenoh.Encoding:
+        """The samples' encoding."""
+        return self._inner.encoding
+
+    @property
     def sequence(self) -> int:
         """Samples published (the last sequence number)."""
         return self._sequence
@@ -248,53 +253,42 @@ class Outlet:
         zio.close_quietly(self._inner, self._liveliness)
 
 
-class Wire:
-    """One program's view of slamcal's streams on a Zenoh session, under a profile.
+class Profile:
+    """The names of slamcal's streams under a profile: topics, keys, and what a received key is.
+
+    Pure (no session): ``Wire`` adds the publishers, subscriptions and tokens.
 
     Args:
-        zsession: an open session (timestamping on, as ``zenoh_io.open_session`` sets).
         keys: the prefix (the slamcal profile's keys).
         ros: the ``ros`` config section (profile, namespace, domain, topics).
         profile: overrides ``ros.profile``.
-        node: the ROS node name under rmw_zenoh (``slamcal``; the tools use their own).
         topics: the session topics of the inputs (``Config.topics``), for record and replay.
     """
 
-    def __init__(self, zsession: zenoh.Session, keys: zio.Keys, ros: RosConfig | None = None, *,
-                 profile: str | None = None, node: str = NODE, topics: TopicsConfig | None = None) -> None:
-        self.zsession = zsession
+    def __init__(self, keys: zio.Keys, ros: RosConfig | None = None, *, profile: str | None = None,
+                 topics: TopicsConfig | None = None) -> None:
         self.keys = keys
         self.ros = ros or RosConfig()
         self.profile = profile or self.ros.profile
         if self.profile not in PROFILES:
             raise ConfigError(f"ros.profile: expected one of {', '.join(PROFILES)}, got {self.profile!r}")
-        self.node = node
         self.topics = topics or TopicsConfig()
         self.domain = int(self.ros.domain_id)
         self.namespace = fully_qualified(self.ros.namespace, "")
-        self._outlets: list[Outlet] = []
-        self._subscribers: list[Any] = []
-        self._tokens: list[Any] = []
         self._encodings: dict[str, str] = {}  # rmw data key -> the encoding its type makes (cache)
-        self.zid = ""
-        self.nid = -1
-        self.node_token: str | None = None
-        if self.profile == RMW_ZENOH:
-            self.zid = str(zsession.info.zid())
-            self.nid = next(_NODE_IDS)
-            self.node_token = node_token(self.domain, self.zid, self.nid, self.namespace, node)
-            self._tokens.append(zsession.liveliness().declare_token(self.node_token))
 
     @property
     def ros_profile(self) -> bool:
         """True under ``bridge`` and ``rmw_zenoh`` (CDR status, ROS topic names)."""
         return self.profile != SLAMCAL
 
-    # ---- names
-
     def topic(self, relative: str) -> str:
         """The fully qualified ROS topic of a stream (``ros.topics``, under the namespace)."""
         return fully_qualified(self.namespace, getattr(self.ros.topics, STREAMS[relative].field))
+
+    def name(self, relative: str) -> str:
+        """What a stream is called under this profile: its key (slamcal) or its ROS topic."""
+        return self.topic(relative) if self.ros_profile else self.keys.key(relative)
 
     def typename(self, relative: str) -> str | None:
         """A stream's type on this profile (None: the slamcal profile's JSON status)."""
@@ -322,8 +316,26 @@ class Wire:
         each sample's key, so a wrong one is a named rejection, not silence).
         """
         if self.profile == RMW_ZENOH:
-            return f"{self.domain}/{self.topic(relative).strip('/')}/*/*"
+            return self.topic_pattern(self.topic(relative))
         return self.key(relative)
+
+    def topic_pattern(self, topic: str) -> str:
+        """The key expression of a ROS topic (or a pattern of them, ``*`` and ``**``) of any type."""
+        body = topic.strip("/")
+        if self.profile == BRIDGE:
+            return body or "**"
+        if not body:
+            return f"{self.domain}/**"
+        return f"{self.domain}/{body}" if body.endswith("**") else f"{self.domain}/{body}/*/*"
+
+    @property
+    def everything(self) -> str:
+        """The key expression of every topic of this profile (record's subscription)."""
+        if self.profile == SLAMCAL:
+            return self.keys.all
+        if self.profile == RMW_ZENOH:
+            return f"{self.domain}/**"
+        return f"{self.namespace.strip('/')}/**" if self.namespace.strip("/") else "**"
 
     def encoding_of(self, key: str, encoding: str) -> str:
         """A received sample's encoding, with the ROS type an rmw_zenoh data key names (its samples carry none)."""
@@ -352,26 +364,63 @@ class Wire:
             return self.topic(relative)
         return fully_qualified(self.namespace, session_topic)
 
-    def describe(self, key: str, encoding: str) -> tuple[str, str | None]:
-        """``(session topic, ROS type or None)`` of a sample received on any key of this profile."""
+    def received(self, key: str, encoding: str) -> tuple[str, str | None]:
+        """``(name, ROS type or None)`` of a sample on any key of this profile: its ROS topic, or (slamcal) its key.
+
+        The type: the one an rmw_zenoh key names, else the encoding's, else the stream's.
+        """
         if self.profile == SLAMCAL:
             relative = self.keys.relative(key) or key
             typename = zio.type_from_encoding(encoding)
             if typename is None and (zio.is_cdr(encoding) or encoding.startswith("zenoh/bytes")):
                 typename = zio.KEY_TYPES.get(relative)
-            return zio.relative_to_topic(relative, self.topics), typename
+            return key, typename
         if self.profile == RMW_ZENOH:
             parsed = parse_data_key(key)
-            if parsed is None:
-                return "/" + key, zio.type_from_encoding(encoding)
-            return self.session_topic(parsed[1]), parsed[2]
+            if parsed is not None:
+                return parsed[1], parsed[2]
+            return "/" + key.strip("/"), zio.type_from_encoding(encoding)
         topic = "/" + key.strip("/")
         typename = zio.type_from_encoding(encoding)
         if typename is None:
             for relative, stream in STREAMS.items():
                 if self.topic(relative) == topic:
                     typename = stream.typename
-        return self.session_topic(topic), typename
+        return topic, typename
+
+    def describe(self, key: str, encoding: str) -> tuple[str, str | None]:
+        """``(session topic, ROS type or None)`` of a sample received on any key of this profile (record)."""
+        name, typename = self.received(key, encoding)
+        if self.profile == SLAMCAL:
+            return zio.relative_to_topic(self.keys.relative(key) or key, self.topics), typename
+        return self.session_topic(name), typename
+
+
+class Wire(Profile):
+    """One program's streams on a Zenoh session under a profile: publishers, subscriptions, rmw_zenoh tokens.
+
+    Args:
+        zsession: an open session (timestamping on, as ``zenoh_io.open_session`` sets).
+        keys, ros, profile, topics: as for ``Profile``.
+        node: the ROS node name under rmw_zenoh (``slamcal``; the tools use their own).
+    """
+
+    def __init__(self, zsession: zenoh.Session, keys: zio.Keys, ros: RosConfig | None = None, *,
+                 profile: str | None = None, node: str = NODE, topics: TopicsConfig | None = None) -> None:
+        super().__init__(keys, ros, profile=profile, topics=topics)
+        self.zsession = zsession
+        self.node = node
+        self._outlets: list[Outlet] = []
+        self._subscribers: list[Any] = []
+        self._tokens: list[Any] = []
+        self.zid = ""
+        self.nid = -1
+        self.node_token: str | None = None
+        if self.profile == RMW_ZENOH:
+            self.zid = str(zsession.info.zid())
+            self.nid = next(_NODE_IDS)
+            self.node_token = node_token(self.domain, self.zid, self.nid, self.namespace, node)
+            self._tokens.append(zsession.liveliness().declare_token(self.node_token))
 
     # ---- publishers and subscribers
 
@@ -448,7 +497,8 @@ class Wire:
 
 
 __all__ = [
-    "ATTACHMENT_SIZE", "LATCHED_QOS", "NODE", "PROFILES", "STREAMS", "VOLATILE_QOS", "Outlet", "Stream", "Wire",
+    "ATTACHMENT_SIZE", "LATCHED_QOS", "NODE", "PROFILES", "STREAMS", "VOLATILE_QOS", "Outlet", "Profile", "Stream",
+    "Wire",
     "attachment", "bridge_key", "data_key", "entity_token", "fully_qualified", "gid", "mangle", "node_token",
     "parse_attachment", "parse_data_key", "qos_string",
 ]

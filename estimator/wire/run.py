@@ -18,8 +18,9 @@ from estimator.core.interface import Estimator
 from estimator.errors import ConfigError
 from estimator.io.calibfile import read_calibration
 from estimator.solve.passthrough import PassThroughEstimator
-from estimator.wire.daemon import run_daemon
 from estimator.wire.common import add_common_arguments, config_from_args, install_stop_handlers, keys_from_args
+from estimator.wire.daemon import run_daemon
+from estimator.wire.ros import Profile
 
 
 ESTIMATORS = ("pass-through", "online")
@@ -65,11 +66,12 @@ def main(args: argparse.Namespace) -> int:
     estimator = make_estimator(args.estimator, config, calibration)
     report = run_daemon(config, estimator, prefix=keys.prefix, connect=args.connect, listen=args.listen,
                         state_file=args.state_file, stop_event=stop)
+    names = Profile(keys, config.ros)
     for kind, counts in sorted(report.inputs.items()):
-        print(f"{keys.key(kind)}: {counts.get('received', 0)} received, {counts.get('accepted', 0)} accepted, "
+        print(f"{names.name(kind)}: {counts.get('received', 0)} received, {counts.get('accepted', 0)} accepted, "
               f"{counts.get('rejected', 0)} rejected")
     for kind, n in sorted(report.outputs.items()):
-        print(f"{keys.key(kind)}: {n} published")
+        print(f"{names.name(kind)}: {n} published")
     if report.state_file is not None:
         print(f"state: {report.state_file} ({report.state_saves} saves)")
     return 0
