@@ -89,21 +89,22 @@ class SessionWriter:
         self.count += 1
 
     def device_pose(self, topic: str, stamp: float, frame_id: str, translation: np.ndarray,
-                    quat_xyzw: np.ndarray, log_time: float | None = None) -> None:
-        """A PoseStamped (``map_T_device``)."""
-        raw = msgs.encode_pose_stamped(stamp, frame_id, translation, quat_xyzw)
+                    quat_xyzw: np.ndarray, log_time: float | None = None, stamp_ns: int | None = None) -> None:
+        """A PoseStamped (``map_T_device``); ``stamp_ns``: the header stamp exactly [ns] (else ``stamp`` rounded)."""
+        raw = msgs.encode_pose_stamped(stamp, frame_id, translation, quat_xyzw, stamp_ns=stamp_ns)
         self.write_raw(topic, msgs.POSE_STAMPED, stamp if log_time is None else log_time, raw)
 
     def joint_state(self, topic: str, stamp: float, names: list[str] | tuple[str, ...],
-                    positions: np.ndarray, log_time: float | None = None) -> None:
-        """A JointState."""
-        raw = msgs.encode_joint_state(stamp, names, positions)
+                    positions: np.ndarray, log_time: float | None = None, stamp_ns: int | None = None) -> None:
+        """A JointState (``stamp_ns``: as for ``device_pose``)."""
+        raw = msgs.encode_joint_state(stamp, names, positions, stamp_ns=stamp_ns)
         self.write_raw(topic, msgs.JOINT_STATE, stamp if log_time is None else log_time, raw)
 
     def odometry(self, topic: str, stamp: float, frame_id: str, child_frame_id: str,
-                 translation: np.ndarray, quat_xyzw: np.ndarray, log_time: float | None = None) -> None:
-        """An Odometry (``odom_T_footprint``)."""
-        raw = msgs.encode_odometry(stamp, frame_id, child_frame_id, translation, quat_xyzw)
+                 translation: np.ndarray, quat_xyzw: np.ndarray, log_time: float | None = None,
+                 stamp_ns: int | None = None) -> None:
+        """An Odometry (``odom_T_footprint``; ``stamp_ns``: as for ``device_pose``)."""
+        raw = msgs.encode_odometry(stamp, frame_id, child_frame_id, translation, quat_xyzw, stamp_ns=stamp_ns)
         self.write_raw(topic, msgs.ODOMETRY, stamp if log_time is None else log_time, raw)
 
     def plane(self, topic: str, log_time: float, coef: np.ndarray) -> None:
@@ -111,9 +112,10 @@ class SessionWriter:
         self.write_raw(topic, msgs.PLANE, log_time, msgs.encode_plane(coef))
 
     def pose_with_covariance(self, topic: str, stamp: float, frame_id: str, translation: np.ndarray,
-                             quat_xyzw: np.ndarray, covariance_ros: np.ndarray) -> None:
-        """A PoseWithCovarianceStamped (covariance in ROS order and axes)."""
-        raw = msgs.encode_pose_with_covariance(stamp, frame_id, translation, quat_xyzw, covariance_ros)
+                             quat_xyzw: np.ndarray, covariance_ros: np.ndarray, stamp_ns: int | None = None) -> None:
+        """A PoseWithCovarianceStamped (covariance in ROS order and axes; ``stamp_ns`` as for ``device_pose``)."""
+        raw = msgs.encode_pose_with_covariance(stamp, frame_id, translation, quat_xyzw, covariance_ros,
+                                               stamp_ns=stamp_ns)
         self.write_raw(topic, msgs.POSE_WITH_COVARIANCE, stamp, raw)
 
     def close(self) -> Path:

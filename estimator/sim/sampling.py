@@ -3,8 +3,8 @@
 ``SimOptions`` holds every rate, noise, lag and clock setting of ``slamcal simulate``.
 Stamps are whole nanoseconds from the session start on exact integer grids
 (``grid_ns``); a robot clock runs ``drift`` fast (``drifted_ns`` and its
-inverse ``true_s``); ``written_ns`` is what a stamp becomes once written as
-seconds. ``core_noise`` draws white noise so that the samples a synchronised
+inverse ``true_s``); ``written_ns`` is what a stamp is written as (itself:
+stamps are written in integer nanoseconds). ``core_noise`` draws white noise so that the samples a synchronised
 session has get the same values whatever margin a clock offset adds.
 
 The pose helpers at the end (``planar``, ``perturb``, ``random_unit``,
@@ -137,19 +137,12 @@ def true_s(robot_rel_ns: np.ndarray, drift: float) -> np.ndarray:
 
 
 def written_ns(ns: np.ndarray) -> np.ndarray:
-    """The nanoseconds a stamp of ``ns * 1e-9`` seconds is written as (messages.stamp_of).
+    """The nanoseconds a stamp is written as: exactly these (``io.bags`` writes header stamps as integer nanoseconds).
 
-    Identity for simulation clocks (small starts); for large starts it snaps
-    each stamp to one that survives the seconds round trip, so the truth is
-    computed at the stamp really written.
+    Kept as the one place that says so: sessions used to go through float
+    seconds, which cannot hold a nanosecond near epoch times.
     """
-    out = np.asarray(ns, dtype=np.int64)
-    for _ in range(3):
-        back = np.rint((out / 1e9) * 1e9).astype(np.int64)
-        if np.array_equal(back, out):
-            break
-        out = back
-    return out
+    return np.asarray(ns, dtype=np.int64)
 
 # --------------------------------------------------------------------------- pose helpers
 

@@ -547,13 +547,13 @@ def _write_bag(path: Path, rob: SimRobot, device: list, joints: list, odom_stamp
             log_s = log_ns / 1e9
             if kind == 0:
                 stamp, _, t, q = device[i]
-                writer.device_pose(topics.device_pose, stamp / 1e9, MAP_FRAME, t, q, log_time=log_s)
+                writer.device_pose(topics.device_pose, stamp / 1e9, MAP_FRAME, t, q, log_time=log_s, stamp_ns=stamp)
             elif kind == 1:
                 stamp, _, names, values = joints[i]
-                writer.joint_state(topics.joint_states, stamp / 1e9, names, values, log_time=log_s)
+                writer.joint_state(topics.joint_states, stamp / 1e9, names, values, log_time=log_s, stamp_ns=stamp)
             elif kind == 2:
                 writer.odometry(topics.odom, odom_stamp[i] / 1e9, ODOM_FRAME, rob.model.footprint_frame,
-                                odom_t[i], odom_q[i], log_time=log_s)
+                                odom_t[i], odom_q[i], log_time=log_s, stamp_ns=int(odom_stamp[i]))
             else:
                 writer.plane(topics.floor, log_s, floor_coefs[i])
             if total > 20_000 and (n + 1) % step == 0:
