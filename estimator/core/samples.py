@@ -101,6 +101,8 @@ class Samples:
         map_frame: the device pose's header.frame_id.
         mount_frame: the URDF link (or the mount stream's child frame).
         report: what was rejected on the way.
+        stamps_ns: (N,) int64, the device stamps exactly [ns] (None: not known; ``stamps`` is
+            their float seconds, about 240 ns coarse near epoch times).
     """
 
     stamps: np.ndarray
@@ -116,6 +118,7 @@ class Samples:
     map_frame: str = "map"
     mount_frame: str = "mount"
     report: InputReport = field(default_factory=InputReport)
+    stamps_ns: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.segment is None:
@@ -151,4 +154,5 @@ class Samples:
             map_frame=self.map_frame,
             mount_frame=self.mount_frame,
             report=self.report,
+            stamps_ns=pick(self.stamps_ns),
         )

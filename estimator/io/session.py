@@ -285,7 +285,9 @@ def align(streams: SessionStreams, config: Config, time_offset: float | None = N
     segment = _segments(keep, breaks, idx)
     map_segment = _map_segments(device.verdicts, idx)
     frames = collections.Counter(device.values[i].frame_id for i in idx if device.values[i].frame_id)
+    exact = [device.values[i].stamp_ns for i in idx]
     samples = Samples(
+        stamps_ns=None if any(s is None for s in exact) else np.array(exact, dtype=np.int64),
         stamps=at,
         map_T_device=map_T_device,
         odom_T_mount=odom_T_mount,

@@ -116,7 +116,7 @@ def _daemon_footprints(folder: Path, config: Config, calibration: Calibration, r
     """Run the daemon (online estimator) on loopback, replay the session into it, collect its footprints.
 
     Returns:
-        (stamps (M,), map_T_footprint (M, 4, 4), device poses replayed, the daemon's report as a dict).
+        (stamps (M,) exact [ns], map_T_footprint (M, 4, 4), device poses replayed, the daemon's report as a dict).
     """
     from estimator.wire import daemon as dm
     from estimator.io import messages as msgs
@@ -158,7 +158,7 @@ def _daemon_footprints(folder: Path, config: Config, calibration: Calibration, r
             raise box["error"]
         log.info("demo: could not listen on %s (%s): trying another port", endpoint, box["error"])
     lock = threading.Lock()
-    got: dict[float, np.ndarray] = {}
+    got: dict[int, np.ndarray] = {}  # exact stamp [ns] -> translation and quaternion
     last_arrival = [time.monotonic()]
 
     def on_footprint(sample: Any) -> None:
@@ -167,7 +167,7 @@ def _daemon_footprints(folder: Path, config: Config, calibration: Calibration, r
         except Exception:  # noqa: BLE001 - a bad message is not ours to crash on
             return
         with lock:
-            got[value.stamp] = np.r_[value.translation, value.quat_xyzw]
+            got[value.stamp_ns] = np.r_[value.translation, value.quat_xyzw]
             last_arrival[0] = time.monotonic()
 
     client = None
@@ -195,8 +195,8 @@ def _daemon_footprints(folder: Path, config: Config, calibration: Calibration, r
     report = box.get("report")
     if not got:
         raise DemoError(f"the daemon published no footprint on {keys.footprint_pose} for {sent} device poses")
-    stamps = np.array(sorted(got))
-    tq = np.array([got[s] for s in stamps])
+    stamps = np.array(sorted(got), dtype=np.int64)
+    tq = np.array([got[s] for s in stamps.tolist()])
     info = {"rejected": getattr(report, "rejected", {}), "outputs": getattr(report, "outputs", {})}
     return stamps, poses.from_tq(tq[:, :3], tq[:, 3:]).reshape(-1, 4, 4), sent, info
 
@@ -294,7 +294,7 @@ def run_demo(
         stamps, T, sent, info = _daemon_footprints(swing_dir, config_s, cal, rate, port, prefix)
         run.daemon_seconds = time.perf_counter() - t_daemon
         run.daemon_rejected = info["rejected"]
-        daemon_file = write_tum(swing_dir / f"daemon{suffix}.tum", stamps, T,
+        daemon_file = write_tum(swing_dir / f"daemon{suffix}.tum", stamps, T, stamps_ns=True,
                                 header=f"slamcal demo: footprints the daemon published on {prefix}/footprint/pose "
                                        f"({cal_file.name})")
         progress(f"  {len(stamps)} footprints for {sent} device poses in {run.daemon_seconds:.1f} s -> {daemon_file}")

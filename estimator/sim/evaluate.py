@@ -430,7 +430,8 @@ def compute_outputs(folder: str | Path, calibration: str | Path | None = None, *
 
             log.info("evaluate --run: online estimator over %s", folder / "session")
             stamps, T, _ = run_online(as_calibrated, config, cal)
-            written[key] = write_tum(paths[key], stamps, T,
+            exact = as_calibrated.stamps_ns  # the device stamps to the nanosecond: nine decimals
+            written[key] = write_tum(paths[key], stamps if exact is None else exact, T, stamps_ns=exact is not None,
                                      header=f"slamcal evaluate --run: online estimator (run_online), {cal_path.name}")
         else:
             log.info("evaluate --run: smoothing %s (%s)", folder / "session", key)

@@ -77,6 +77,7 @@ class SmoothResult:
         map_frame, mount_frame: frame names for writers.
         calibration: X at the last keyframe as a Calibration (observability from the prior).
         info: solver figures (keyframes, factors, iterations, errors, timings).
+        stamps_ns: (N,) the device stamps exactly [ns] (None: not known).
     """
 
     stamps: np.ndarray
@@ -91,6 +92,7 @@ class SmoothResult:
     mount_frame: str
     calibration: Calibration
     info: dict[str, Any] = field(default_factory=dict)
+    stamps_ns: np.ndarray | None = None
 
 
 def smooth_floor(stamps: np.ndarray, floor: np.ndarray | None, window: float = FLOOR_WINDOW) -> np.ndarray | None:
@@ -327,7 +329,8 @@ def smooth(
     log.info("smooth: %d poses, %.1f s of session in %.2f s (%.0fx real time)", N, samples.duration,
              info["total_s"], samples.duration / max(info["total_s"], 1e-9))
     return SmoothResult(samples.stamps.copy(), out, covs, X_all, key_stamps, key_X, key_cov, adjust,
-                        samples.map_frame, final.mount_frame, final, info)
+                        samples.map_frame, final.mount_frame, final, info,
+                        None if samples.stamps_ns is None else samples.stamps_ns.copy())
 
 
 def read_timed_session(path: str | Path, config: Config, robot: RobotModel,
@@ -367,7 +370,8 @@ def write_bag(result: SmoothResult, path: str | Path) -> Path:
                                         kt[k], kq[k], cov)
         for i in range(len(result.stamps)):
             writer.pose_with_covariance(FOOTPRINT_TOPIC, float(result.stamps[i]), result.map_frame, t[i], q[i],
-                                        result.covariance_ros[i])
+                                        result.covariance_ros[i],
+                                        None if result.stamps_ns is None else int(result.stamps_ns[i]))
     return Path(path)
 
 
@@ -375,6 +379,8 @@ def write_tum_trajectory(result: SmoothResult, path: str | Path) -> Path:
     """``traj.tum``: ``stamp tx ty tz qx qy qz qw`` per device pose, sorted (atomic write)."""
     what = "corrected (smoothed X, floor alignment)" if result.adjusted else "uncorrected (calibration X)"
     header = f"slamcal smooth: map_T_footprint in {result.map_frame}, {what}\nstamp tx ty tz qx qy qz qw"
+    if result.stamps_ns is not None:  # exact: nine decimals
+        return write_tum(path, result.stamps_ns, result.map_T_footprint, header=header, stamps_ns=True)
     return write_tum(path, result.stamps, result.map_T_footprint, header=header)
 
 

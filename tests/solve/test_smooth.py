@@ -167,6 +167,19 @@ def test_cli_no_adjust_and_bad_input(swing, tmp_path):
         sm.smooth(Samples(s.stamps, s.map_T_device, s.odom_T_mount), swing.config, None)
 
 
+def test_cli_writes_the_device_stamps_to_the_nanosecond(simulated, tmp_path, bag_messages):
+    # Epoch-sized stamps (1.7e9 s): float seconds are about 240 ns coarse there, the files must not be.
+    folder = simulated("pepper", "bidir", 1, duration=12.0, start=1.7e9)
+    out, bag = tmp_path / "traj.tum", tmp_path / "smoothed"
+    assert sm.main(_args(folder / "session", folder / "config.yaml", out, None, no_adjust=True, bag=bag)) == 0
+    device = [m.header.stamp for _, m in bag_messages(folder)["/device/pose"]]
+    lines = [line.split()[0] for line in out.read_text().splitlines() if not line.startswith("#")]
+    assert lines == [f"{t.sec}.{t.nanosec:09d}" for t in device]
+    assert any(round((t.sec + t.nanosec * 1e-9) * 1e9) != t.sec * 10**9 + t.nanosec for t in device)
+    written = [m.header.stamp for _, m in bag_messages(bag)[sm.FOOTPRINT_TOPIC]]
+    assert [(t.sec, t.nanosec) for t in written] == [(t.sec, t.nanosec) for t in device]
+
+
 # ------------------------------------------------------------------ pieces
 
 
