@@ -27,8 +27,12 @@ one run:
 Both peers and the daemon share this process (and its GIL): the bare hop
 pays the same, so the ratio is what the daemon adds.
 
+With ``--ros-profile bridge|rmw_zenoh`` the daemon and the peers use that
+profile's keys (under rmw_zenoh: graph tokens, and the 33-byte attachment on
+every footprint): what the profile costs on the per-pose path.
+
 Usage: python scripts/bench_daemon.py [--duration 3600] [--via daemon|estimator] [--rate 20]
-       [--poses 600] [--pace 30] [--seed 0] [--out DIR]
+       [--poses 600] [--pace 30] [--seed 0] [--out DIR] [--ros-profile slamcal|bridge|rmw_zenoh]
 """
 
 from __future__ import annotations
@@ -52,6 +56,7 @@ from estimator.io import messages as msgs
 from estimator.core import poses
 from estimator.wire import zenoh_io as zio
 from estimator.wire import replay as zt
+from estimator.wire import ros
 from estimator.core.calibration import Calibration
 from estimator.io.calibfile import read_calibration
 from estimator.config import Config
@@ -85,12 +90,16 @@ def session_folder(out: Path, seed: int, duration: float) -> tuple[Path, bool]:
     return folder, reused
 
 
+PROFILE = "slamcal"  # --ros-profile
+
+
 def loopback(config: Config, status_period: float = 0.5) -> Config:
-    """The session's config on loopback only (no multicast), with a quicker status."""
+    """The session's config on loopback only (no multicast), with a quicker status, on the ``--ros-profile``."""
     return dataclasses.replace(
         config,
         zenoh=dataclasses.replace(config.zenoh, multicast_scouting=False, connect=(), listen=()),
         daemon=dataclasses.replace(config.daemon, status_period=status_period),
+        ros=dataclasses.replace(config.ros, profile=PROFILE),
     )
 
 
@@ -219,10 +228,11 @@ def measure_latency(folder: Path, poses_n: int, pace: float) -> dict[str, Any]:
             pongs: queue.SimpleQueue[float] = queue.SimpleQueue()
             footprints: queue.SimpleQueue[float] = queue.SimpleQueue()
             entities.append(client.declare_subscriber("bench/echo/pong", lambda s: pongs.put(time.perf_counter())))
-            entities.append(client.declare_subscriber(run.keys.footprint_pose,
+            names = ros.Profile(run.keys, config.ros)
+            entities.append(client.declare_subscriber(names.key(zio.FOOTPRINT_POSE),
                                                       lambda s: footprints.put(time.perf_counter())))
             ping = client.declare_publisher("bench/echo/ping", encoding=zio.cdr_encoding(msgs.POSE_STAMPED))
-            pubs = {k: client.declare_publisher(run.keys.key(k), encoding=zio.cdr_encoding(zio.KEY_TYPES[k]))
+            pubs = {k: client.declare_publisher(names.key(k), encoding=zio.cdr_encoding(zio.KEY_TYPES[k]))
                     for k in zio.INPUT_KEYS}
             entities += [ping, *pubs.values()]
             _wait_matching([ping, *pubs.values()])
@@ -302,10 +312,11 @@ def run_hour(folder: Path, via: str, rate: float, window: float) -> dict[str, An
         with DaemonRun(config, est) as run:
             zs = zio.open_session(config.zenoh, connect=[run.endpoint])
             got = [0]
-            sub = zs.declare_subscriber(run.keys.footprint_pose, lambda s: got.__setitem__(0, got[0] + 1))
+            names = ros.Profile(run.keys, config.ros)
+            sub = zs.declare_subscriber(names.key(zio.FOOTPRINT_POSE), lambda s: got.__setitem__(0, got[0] + 1))
             try:
-                result = zt.replay(folder / "session", run.keys, rate, zs, wait_subscribers=10.0)
-                published = result.counts.get(zio.DEVICE_POSE, 0)
+                result = zt.replay(folder / "session", run.keys, rate, zs, wait_subscribers=10.0, ros=config.ros)
+                published = result.counts.get(names.name(zio.DEVICE_POSE) if names.ros_profile else zio.DEVICE_POSE, 0)
                 seen, quiet = -1, time.monotonic()
                 while got[0] < published and time.monotonic() - quiet < 5.0:
                     if got[0] != seen:
@@ -359,7 +370,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pace", type=float, default=30.0, help="(a): device poses per second (0: back to back)")
     parser.add_argument("--seed", type=int, default=0, help="simulator seed")
     parser.add_argument("--out", type=Path, default=None, help="folder for the sessions (default: a temp folder)")
+    parser.add_argument("--ros-profile", choices=ros.PROFILES, default="slamcal",
+                        help="the keys the daemon and the peers use (default slamcal)")
     args = parser.parse_args(argv)
+    global PROFILE
+    PROFILE = args.ros_profile
     out = args.out or Path(tempfile.mkdtemp(prefix="slamcal-bench-daemon-"))
     rss_process = rss_mb()
 
@@ -370,6 +385,7 @@ def main(argv: list[str] | None = None) -> int:
     b50, b99, bmax = _percentiles(lat["bare_ms"])
     d50, d99, dmax = _percentiles(lat["daemon_ms"])
     ind = lat["in_daemon"]
+    print(f"profile {PROFILE}")
     print(f"(a) latency, {lat['n']} round trips at {args.pace:g} Hz (joint states and odometry streaming, "
           f"online estimator, {lat['keyframes']} keyframes solved meanwhile), payloads {lat['payloads'][0]} B out, "
           f"{lat['payloads'][1]} B back:")
