@@ -151,6 +151,10 @@ def encode_pose_with_covariance(
     """CDR bytes of a geometry_msgs/msg/PoseWithCovarianceStamped.
 
     Args:
+        stamp: header stamp [s].
+        frame_id: header frame.
+        translation: (3,) position [m].
+        quat_xyzw: (4,) orientation.
         covariance_ros: (6, 6) in ROS order (x, y, z, rot x, rot y, rot z), parent axes.
         stamp_ns: the exact stamp [ns] (an answer carries its input's); None: ``stamp`` rounded.
     """

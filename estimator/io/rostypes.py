@@ -89,7 +89,7 @@ def _individual(typename: str) -> tuple[dict[str, Any], list[str]]:
 
 
 def type_description(typename: str) -> dict[str, Any]:
-    """rosidl's type description of a message type (``pkg/msg/Name``): the type and every type it refers to.
+    """The type description rosidl makes of a message type (``pkg/msg/Name``): it and every type it refers to.
 
     Raises:
         KeyError: the typestore does not know the type (or one it refers to).

@@ -14,6 +14,7 @@ machines); the node stands in for one.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import signal
@@ -35,6 +36,7 @@ from estimator.wire import echo as echo_mod
 from estimator.wire import record as record_mod
 from estimator.wire import replay as replay_mod
 from estimator.wire import zenoh_io as zio
+from estimator.wire.common import add_common_arguments, config_from_args
 from tests.support import ros_node as rn
 from tests.support.daemon import running_daemon, sim_config
 from tests.support.processes import subprocess_env
@@ -188,7 +190,7 @@ def test_rmw_zenoh_robot_hears_slamcal_and_slamcal_hears_the_robot(simulated, tm
                 answers.append(footprints.get(timeout=1.0))
             except Exception:  # noqa: BLE001 - queue.Empty: keep waiting
                 assert run.poll() is None, run.communicate()
-        for i, (payload, att) in enumerate(answers, start=1):
+        for i, (_, att) in enumerate(answers, start=1):
             _check_attachment(att, footprint_entity.gid, i, t0)
         stamps = [_stamp_ns(PWC, payload) for payload, _ in answers]
         assert stamps == poses_sent  # in order, each exactly its device pose's stamp
@@ -329,10 +331,6 @@ def test_slamcal_profile_footprints_carry_their_poses_stamps_to_the_nanosecond(s
 
 
 def test_a_config_names_the_profile_and_the_cli_overrides_it(tmp_path: Path) -> None:
-    from estimator.wire.common import add_common_arguments, config_from_args
-
-    import argparse
-
     parser = argparse.ArgumentParser()
     add_common_arguments(parser)
     (tmp_path / "c.yaml").write_text("ros:\n  profile: bridge\n  namespace: robot1\n")

@@ -291,7 +291,8 @@ class BridgeRobot:
         samples: queue.SimpleQueue[tuple[bytes, bytes | None]] = queue.SimpleQueue()
 
         def on_sample(sample: zenoh.Sample) -> None:
-            samples.put((sample.payload.to_bytes(), None if sample.attachment is None else sample.attachment.to_bytes()))
+            attachment = None if sample.attachment is None else sample.attachment.to_bytes()
+            samples.put((sample.payload.to_bytes(), attachment))
 
         if latched:
             sub = zenoh.ext.declare_advanced_subscriber(
