@@ -31,12 +31,12 @@ import gtsam
 import numpy as np
 
 import factors
-from estimator.core import poses
-from estimator.core.calibration import Calibration, PARAMETERS, covariance_in_mount_axes
-from estimator.io.calibfile import write_calibration
 from estimator.config import Config
-from estimator.errors import CalibrationError, UndeterminedError
+from estimator.core import poses
+from estimator.core.calibration import PARAMETERS, Calibration, covariance_in_mount_axes
 from estimator.core.samples import Samples
+from estimator.errors import CalibrationError, UndeterminedError
+from estimator.io.calibfile import write_calibration
 from estimator.solve.pairs import MotionPairs, keyframes, odometry_scales, rescale_odometry, select_pairs
 from factors.world import world_error, world_factor
 
@@ -287,7 +287,8 @@ def refine(samples: Samples, pairs: MotionPairs, X0: gtsam.Pose3, config: Config
     values.insert(X_KEY, X0)
     for s in range(stretches.count):
         k = int(np.flatnonzero(stretches.label == s)[0])
-        Y0 = poses.to_pose3(samples.map_T_device[k] @ poses.inverse(X0.matrix()) @ poses.inverse(samples.odom_T_mount[k]))
+        map_T_odom = samples.map_T_device[k] @ poses.inverse(X0.matrix()) @ poses.inverse(samples.odom_T_mount[k])
+        Y0 = poses.to_pose3(map_T_odom)
         values.insert(_y_key(s), Y0)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(config.calibration.max_iterations)
@@ -511,7 +512,7 @@ def observability(X: gtsam.Pose3, terms: _Terms) -> dict[str, str]:
 def calibrate_session(path: str | Path, config: Config, robot: RobotModel | None = None) -> CalibrationResult:
     """Read a session, find its clock offset and joint latency, align it with them, and calibrate.
 
-    The timing search (``estimator.timing.timesync.estimate_timing``) always runs
+    The timing search (``estimator.timing.offline.estimate_timing``) always runs
     when ``config.time.estimate`` is on; when the motion cannot tell, the
     configured values (default 0: synchronised) stay, and calib.yaml says so
     (``time_sync``). ``time_offset`` (device minus robot clock [s]),
@@ -540,7 +541,7 @@ def calibrate(samples: Samples, config: Config, timing: Timing | None = None) ->
     Args:
         samples: aligned samples (``estimator.io.session.read_session`` / ``align``).
         config: the slamcal config.
-        timing: the ``estimator.timing.timesync.Timing`` the samples were aligned with
+        timing: the ``estimator.timing.offline.Timing`` the samples were aligned with
             (its keys go into calib.yaml: ``time_offset``, ``joint_latency``, ...).
 
     Raises:

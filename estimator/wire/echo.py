@@ -122,16 +122,16 @@ def echo(
     advanced subscriber with history).
 
     Args:
-        zsession: an open Zenoh session.
+        zsession: an open Zenoh session to subscribe on (not closed here).
         key: relative to the prefix (``footprint/pose``), or a full key under it;
             wildcards allowed (then each line starts with the relative key). Under
             a ROS profile: a stream's name, an absolute ROS topic or one under the
             namespace (wildcards allowed; then each line starts with the topic).
-        keys: the prefix.
-        sink: takes each line.
+        keys: the prefix ``key`` is relative to.
+        sink: called with each formatted line.
         count: stop after this many messages (0: no limit).
         timeout: stop after this long [s] (None: no limit).
-        stop: set it to end.
+        stop: set it to stop early (None: only ``count`` and ``timeout`` stop).
         ready: set once subscribed.
         ros: the ``ros`` config section (its profile names the keys).
     """
@@ -149,8 +149,8 @@ def echo(
     try:
         zenoh.KeyExpr(full)
     except zenoh.ZError as exc:
-        problem = " ".join(str(exc).split())[:100]
-        raise ConfigError(f"key {full!r}: not a valid Zenoh key expression: {problem}") from None
+        detail = " ".join(str(exc).split())[:100]
+        raise ConfigError(f"key {full!r}: not a valid Zenoh key expression: {detail}") from None
     wildcard = "*" in full
     stop = stop or threading.Event()
     lines: queue.SimpleQueue[tuple[str, bytes, str]] = queue.SimpleQueue()

@@ -183,13 +183,13 @@ def record(
     """Record ``<prefix>/**`` (or a ROS profile's topics) to a rosbag2 MCAP session until ``stop`` or ``duration``.
 
     Args:
-        zsession: an open Zenoh session.
+        zsession: an open Zenoh session (not closed here).
         out: the session folder to create.
-        keys: the prefix.
-        topics: the config's topic names (the inputs are written under them).
+        keys: the prefix (``<prefix>/**`` is recorded, under the slamcal profile).
+        topics: the config's topic names (the inputs are written under them); None: the defaults.
         duration: seconds to record; None = until ``stop`` is set.
-        stop: set it to end the recording.
-        split_every: seconds per storage file.
+        stop: set it to end the recording (None: only ``duration`` ends it).
+        split_every: seconds per storage file (see ``io.bags.SplitBagWriter``).
         ready: set once subscribed.
         ros: the ``ros`` config section (its profile names the keys).
     """

@@ -81,7 +81,7 @@ def replay(
         wait_subscribers: wait up to this long [s] until every publisher has a
             subscriber before starting.
         stop: set to end early.
-        progress_period: seconds between progress log lines.
+        progress_period: log progress (messages sent, session time reached) at most this often [s].
         ros: the ``ros`` config section: its profile names the keys (default: the slamcal profile).
 
     Raises:

@@ -16,18 +16,17 @@ import zenoh
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 
+from estimator.config import TopicsConfig
+from estimator.errors import ConfigError, SessionError
 from estimator.io import messages as msgs
-from estimator.wire import zenoh_io as zio
+from estimator.io.bags import SessionWriter, SplitBagWriter
 from estimator.wire import echo as zecho
 from estimator.wire import record as zrec
 from estimator.wire import replay as zt
-from estimator.io.bags import SessionWriter, SplitBagWriter
-from estimator.config import TopicsConfig
-from estimator.errors import ConfigError, SessionError
+from estimator.wire import zenoh_io as zio
 from tests.support.daemon import NO_SCOUTING
 from tests.support.paths import ROOT
 from tests.support.processes import subprocess_env, wait_listening
-
 
 
 @pytest.fixture
@@ -362,7 +361,9 @@ def test_echo_gets_the_latched_calibration_at_once(peers):
     keys = zio.Keys("slamcal")
     pub = zio.LatchedPublisher(a, keys.calibration, zio.cdr_encoding(msgs.POSE_WITH_COVARIANCE))
     cov = np.diag([1e-6, 4e-6, 9e-6, 1e-8, 4e-8, 9e-8])
-    pub.put(msgs.encode_pose_with_covariance(3.0, "Head", np.array([0.09, 0.0, 0.1]), np.array([0.5, -0.5, -0.5, 0.5]), cov))
+    pub.put(msgs.encode_pose_with_covariance(
+        3.0, "Head", np.array([0.09, 0.0, 0.1]), np.array([0.5, -0.5, -0.5, 0.5]), cov,
+    ))
     try:
         lines: list[str] = []
         n = zecho.echo(b, "calibration", keys, lines.append, count=1, timeout=5.0)
