@@ -7,10 +7,14 @@ token, and the attachment of its third sample.
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import queue
 import struct
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import xxhash
 import zenoh
@@ -21,6 +25,7 @@ from estimator.errors import ConfigError
 from estimator.io import messages as msgs
 from estimator.wire import ros
 from estimator.wire import zenoh_io as zio
+from tests.support.daemon import NO_SCOUTING, running_daemon
 
 STRING_HASH = "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
 CAPTURED_TOKEN = ("@ros2_lv/87/78cf7f7f723020cd89f943acf3eb2710/0/11/MP/%/%/talker/%chatter/"
@@ -258,3 +263,44 @@ def test_rmw_publishers_attach_sequence_time_and_the_gid_of_their_token() -> Non
     finally:
         wire.close()
         zio.close_quietly(b, a)
+
+
+def test_rmw_subscriptions_take_any_attachment_and_name_a_wrong_type(tiny_robot_config: Path, tmp_path: Path) -> None:
+    base = Config.from_yaml(tiny_robot_config)
+    config = dataclasses.replace(base, zenoh=NO_SCOUTING, ros=RosConfig(profile="rmw_zenoh", domain_id=3))
+    names = ros.Profile(zio.Keys(), config.ros)
+    with running_daemon(config, tmp_path) as daemon:
+        zs = zio.open_session(NO_SCOUTING, connect=[daemon.endpoint])
+        answers: queue.SimpleQueue = queue.SimpleQueue()
+        statuses: queue.SimpleQueue = queue.SimpleQueue()
+        subs = [zs.declare_subscriber(names.key(zio.FOOTPRINT_POSE), lambda s: answers.put(s.payload.to_bytes())),
+                zs.declare_subscriber(names.key(zio.STATUS), lambda s: statuses.put(s.payload.to_bytes()))]
+        joints = zs.declare_publisher(names.key(zio.JOINT_STATES))
+        pose = zs.declare_publisher(names.key(zio.DEVICE_POSE))
+        # The same topic with another type in its key (a publisher of the wrong message on /device/pose).
+        wrong = zs.declare_publisher(ros.data_key(3, "/device/pose", msgs.POSE_WITH_COVARIANCE))
+        try:
+            deadline = time.monotonic() + 5
+            while not (joints.matching_status.matching and pose.matching_status.matching
+                       and wrong.matching_status.matching):
+                assert time.monotonic() < deadline
+                time.sleep(0.01)
+            joints.put(msgs.encode_joint_state(9.9, ["turn", "nod"], np.array([0.1, 0.2])))  # no attachment
+            stamp_ns = 1_700_000_000_123_456_789
+            q = np.array([0.0, 0.0, 0.0, 1.0])
+            pose.put(msgs.encode_pose_stamped(0.0, "map", np.zeros(3), q, stamp_ns=stamp_ns), attachment=b"junk")
+            wrong.put(msgs.encode_pose_with_covariance(10.1, "map", np.zeros(3), q, np.eye(6)),
+                      attachment=ros.attachment(1, time.time_ns(), bytes(16)))
+            pose.put(msgs.encode_pose_stamped(0.0, "map", np.zeros(3), q, stamp_ns=stamp_ns + 33_333_333))
+            got = [msgs.nanoseconds_of(msgs.deserialize(answers.get(timeout=5), msgs.POSE_WITH_COVARIANCE).header.stamp)
+                   for _ in range(2)]
+            assert got == [stamp_ns, stamp_ns + 33_333_333]
+            deadline = time.monotonic() + 10
+            while True:
+                status = json.loads(msgs.deserialize(statuses.get(timeout=5), msgs.STRING).data)
+                if status["rejected"] or time.monotonic() > deadline:
+                    break
+            assert status["rejected"] == {"device/pose": {"wrong_type": 1}}
+            assert status["inputs"]["device/pose"]["accepted"] == 2
+        finally:
+            zio.close_quietly(*subs, joints, pose, wrong, zs)
