@@ -18,7 +18,6 @@ from pathlib import Path
 import zenoh
 
 from estimator.config import ROS_PROFILES, Config
-from estimator.wire import ros
 from estimator.wire import zenoh_io as zio
 
 
@@ -66,10 +65,6 @@ def open_from_args(args: argparse.Namespace, config: Config) -> zenoh.Session:
     return zio.open_session(config.zenoh, args.connect, args.listen)
 
 
-def wire_for(zsession: zenoh.Session, keys: zio.Keys, config: Config, node: str) -> ros.Wire:
-    """The streams' keys under the config's ROS profile, for a tool whose ROS node (rmw_zenoh) is ``node``."""
-    return ros.Wire(zsession, keys, config.ros, node=node, topics=config.topics)
-
 
 def install_stop_handlers(stop: threading.Event) -> None:
     """SIGINT and SIGTERM set ``stop`` (only possible from the main thread)."""
@@ -83,5 +78,4 @@ def install_stop_handlers(stop: threading.Event) -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
-__all__ = ["add_common_arguments", "config_from_args", "install_stop_handlers", "keys_from_args", "open_from_args",
-           "wire_for"]
+__all__ = ["add_common_arguments", "config_from_args", "install_stop_handlers", "keys_from_args", "open_from_args"]
