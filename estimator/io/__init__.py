@@ -1,6 +1,6 @@
 """The input and output boundary: files and messages in, validated values out.
 
-ROS 2 messages (CDR), per-message validation, session files (any bag) to
+ROS 2 messages (CDR) and their type hashes (``io.rostypes``), per-message validation, session files (any bag) to
 ``Samples``, calib.yaml, rosbag2 writing (all of it), plain trajectory
 formats (TUM, CSV, OpenCV station pairs).
 

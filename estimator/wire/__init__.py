@@ -1,4 +1,4 @@
-"""Zenoh: keys and sessions, the daemon shell, replay / record / echo.
+"""Zenoh: keys and sessions, the ROS 2 profiles (``wire.ros``), the daemon shell, replay / record / echo.
 
 The daemon drives any ``core.interface.Estimator`` and knows no solver;
 ``wire.run`` (``slamcal run``) is the one module here that imports

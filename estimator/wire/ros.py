@@ -217,11 +217,15 @@ class Outlet:
         self._lock = threading.Lock()
 
     def put(self, payload: bytes, attachment: bytes | None = None, encoding: zenoh.Encoding | None = None) -> None:
-        """Publish one sample."""
-        if self.gid is not None:
-            with self._lock:
-                self._sequence += 1
-                attachment = _ATTACHMENT_HEAD.pack(self._sequence, time.time_ns(), 16) + self.gid
+        """Publish one sample (from any thread: under rmw_zenoh the sequence numbers leave in order)."""
+        if self.gid is None:
+            self._put(payload, attachment, encoding)
+            return
+        with self._lock:
+            self._sequence += 1
+            self._put(payload, _ATTACHMENT_HEAD.pack(self._sequence, time.time_ns(), 16) + self.gid, encoding)
+
+    def _put(self, payload: bytes, attachment: bytes | None, encoding: zenoh.Encoding | None) -> None:
         if encoding is None:
             self._inner.put(payload, attachment=attachment)
         else:
