@@ -119,7 +119,7 @@ class Daemon:
         self.state_file = state_file
         self.started = time.monotonic()
         self.queue: queue.Queue[_Input] = queue.Queue(maxsize=QUEUE_SIZE)
-        self.counts = Counters(keys)  # shared by the callbacks, the worker and the main thread
+        self.counts = Counters(keys, ros.Profile(keys, config.ros).name)  # shared by callbacks, worker, main thread
         self._lock = self.counts.lock  # guards the counts and _pending_state
         self.state_saves = 0
         self.state_errors = 0

@@ -95,7 +95,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -126,10 +126,13 @@ class Counters:
 
     Args:
         keys: the daemon's keys (the log names the full key).
+        name: what the log calls a stream (default: its full key; under a ROS
+            profile its ROS topic, ``wire.ros.Profile.name``).
     """
 
-    def __init__(self, keys: zio.Keys) -> None:
+    def __init__(self, keys: zio.Keys, name: Callable[[str], str] | None = None) -> None:
         self.keys = keys
+        self.name = name or keys.key
         self.lock = threading.Lock()
         self.received: collections.Counter[str] = collections.Counter()
         self.accepted: collections.Counter[str] = collections.Counter()
@@ -212,13 +215,13 @@ class Counters:
         if seen is None:
             self._log_marks[mark] = (now, total)
             return ("%s: %s (%s): %s [first of its kind; counted under the status' %s]",
-                    self.keys.key(kind), what, reason, detail or "-", "rejected" if rejected else "notes")
+                    self.name(kind), what, reason, detail or "-", "rejected" if rejected else "notes")
         t_last, n_last = seen
         if now - t_last < LOG_PERIOD:
             return None
         self._log_marks[mark] = (now, total)
         return ("%s: %s (%s): %d more in %.0f s (%d in all); the last: %s",
-                self.keys.key(kind), what, reason, total - n_last, now - t_last, total, detail or "-")
+                self.name(kind), what, reason, total - n_last, now - t_last, total, detail or "-")
 
     def snapshot(self) -> dict[str, Any]:
         """A copy of the counts, as ``StatusSnapshot`` fields."""
