@@ -49,6 +49,7 @@ class ReplayResult:
     counts: dict[str, int] = field(default_factory=dict)  # relative key (ROS profiles: ROS topic) -> messages
     skipped: dict[str, int] = field(default_factory=dict)  # topic -> messages not published
     duration: float = 0.0  # s of wall time spent publishing
+    flushed: float = 0.0  # s waited after the last message for the transmit queues to drain
     matched: bool = True  # every publisher had a subscriber before the first message
 
 
@@ -147,6 +148,8 @@ def replay(
         last_progress = start_wall
         total = sum(c.msgcount for c in conns)
         sent = 0
+        sent_bytes = 0
+        put_time = 0.0
         for conn, t_ns, raw in reader.messages(connections=conns):
             if stop.is_set():
                 break
@@ -159,19 +162,24 @@ def replay(
                     break
             payload = raw if reader.is2 else reader.typestore.ros1_to_cdr(raw, conn.msgtype)
             pub, encoding, relative = routes[(conn.topic, conn.msgtype)]
+            put_start = time.perf_counter()
             if encoding is None:
                 pub.put(bytes(payload))
             else:
                 pub.put(bytes(payload), encoding=encoding)
+            put_time += time.perf_counter() - put_start
             result.counts[relative] = result.counts.get(relative, 0) + 1
             sent += 1
+            sent_bytes += len(payload)
             now = time.monotonic()
             if now - last_progress >= progress_period:
                 last_progress = now
                 log.info("replay: %d / %d messages, %.1f s of session time", sent, total,
                          (t_ns - first_log) * 1e-9)
         result.duration = time.monotonic() - start_wall
-        log.info("replay: %d messages in %.2f s", sent, result.duration)
+        result.flushed = _flush(sent_bytes, put_time, stop)
+        log.info("replay: %d messages in %.2f s (then %.2f s for the last of them to leave)", sent,
+                 result.duration, result.flushed)
         return result
     finally:
         zio.close_quietly(*publishers.values())
@@ -181,6 +189,33 @@ def replay(
             reader.close()
         except Exception:  # noqa: BLE001
             pass
+
+
+FLUSH_BYTES = 4 << 20  # bytes that can sit in Zenoh's transmit queues and the socket buffers
+FLUSH_MIN = 0.25  # s
+FLUSH_MAX = 15.0  # s
+
+
+def _flush(sent_bytes: int, put_time: float, stop: threading.Event) -> float:
+    """Wait until what was put last has left, before the publishers and the session close.
+
+    Zenoh has no flush: closing a session drops what its transmit queues
+    still hold. A reliable, blocking publisher's ``put`` waits while the
+    queues are full (in bursts, a batch at a time), so the bytes put per
+    second spent inside ``put`` over the whole replay is the rate at which the
+    queues drain (the slowest subscriber's pace); waiting for ``FLUSH_BYTES``
+    at that rate (at least ``FLUSH_MIN``, at most ``FLUSH_MAX``) lets the tail
+    out. Puts that never waited (a paced replay, fast subscribers) give a
+    high rate, hence the short minimum. Returns the seconds waited.
+    """
+    if sent_bytes == 0:
+        return 0.0
+    rate = sent_bytes / put_time if put_time > 0 else math.inf  # bytes per second of put
+    wait = FLUSH_BYTES / rate
+    wait = min(FLUSH_MAX, max(FLUSH_MIN, wait))
+    start = time.monotonic()
+    stop.wait(wait)
+    return time.monotonic() - start
 
 
 def _matching(publisher: Any) -> bool:
@@ -229,7 +264,8 @@ def main(args: argparse.Namespace) -> int:
         zio.close_quietly(zsession)
     for name, n in sorted(result.counts.items()):
         print(f"{keys.key(name) if config.ros.profile == rosw.SLAMCAL else name}: {n}")
-    print(f"total: {sum(result.counts.values())} messages in {result.duration:.2f} s")
+    print(f"total: {sum(result.counts.values())} messages in {result.duration:.2f} s "
+          f"(flushed in {result.flushed:.2f} s)")
     return 0
 
 

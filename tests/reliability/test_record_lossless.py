@@ -37,7 +37,7 @@ from estimator.wire.run import make_estimator
 from estimator.wire.zenoh_io import free_port
 from tests.support.daemon import NO_SCOUTING, Client, running_daemon, sim_config
 from tests.support.paths import ROOT
-from tests.support.processes import subprocess_env
+from tests.support.processes import subprocess_env, wait_listening
 
 
 def _read(path: Path) -> dict[str, list[bytes]]:
@@ -194,3 +194,41 @@ def test_a_killed_recording_is_readable_up_to_its_last_split(tmp_path, how):
         assert len(seqs) >= due, (len(seqs), due, len(sent_at))
     print(f"\nrecord {how}: {len(sent_at)} sent, {len(seqs)} in the file ({meta['message_count']} listed, "
           f"{len(meta['relative_file_paths'])} splits)")
+
+
+@pytest.mark.slow
+def test_replay_at_full_speed_into_record_delivers_every_message(simulated, tmp_path):
+    """``slamcal replay --rate 0`` exits only once every message is out: the recording holds them all."""
+    folder = simulated("pepper", "faults", 0, duration=40)
+    original = _read(folder / "session")
+    port = free_port()
+    out = tmp_path / "rec"
+    recorder = subprocess.Popen(
+        [sys.executable, "-m", "estimator.cli", "record", "--out", str(out), "--listen", f"tcp/127.0.0.1:{port}",
+         "--no-multicast", "--config", str(folder / "config.yaml")],
+        cwd=ROOT, env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_listening(recorder, port)
+        time.sleep(0.5)  # the recorder's subscription is declared
+        replay = subprocess.run(
+            [sys.executable, "-m", "estimator.cli", "replay", str(folder / "session"), "--rate", "0",
+             "--connect", f"tcp/127.0.0.1:{port}", "--no-multicast", "--wait-subscribers", "10",
+             "--config", str(folder / "config.yaml")],
+            cwd=ROOT, env=subprocess_env(), capture_output=True, text=True, timeout=120)
+        assert replay.returncode == 0, replay.stderr
+        time.sleep(0.3)  # what arrived is handed to the writer
+        recorder.send_signal(signal.SIGTERM)
+        stdout, stderr = recorder.communicate(timeout=30)
+    finally:
+        if recorder.poll() is None:
+            recorder.kill()
+            recorder.communicate()
+    assert recorder.returncode == 0, stderr
+    total = sum(len(v) for v in original.values())
+    assert f"total: {total} messages" in replay.stdout, replay.stdout  # it says how many it sent
+    got = _read(out)
+    for topic, payloads in original.items():
+        assert len(got.get(topic, [])) == len(payloads), (topic, len(got.get(topic, [])), len(payloads))
+        assert got[topic] == payloads, topic
+    print(f"\nreplay at full speed: {total} messages sent, "
+          + ", ".join(f"{t} {len(got[t])}/{len(p)}" for t, p in sorted(original.items())))
