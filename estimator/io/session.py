@@ -45,8 +45,8 @@ from estimator.core.events import DROPPED, Event, Reason
 from estimator.core.kinematics import RobotModel
 from estimator.core.samples import InputReport, Samples
 from estimator.errors import SessionError
+from estimator.io import cdrbatch, validate
 from estimator.io import messages as msgs
-from estimator.io import validate
 from estimator.io.messages import JointValue, PoseValue
 
 log = logging.getLogger(__name__)
@@ -106,7 +106,8 @@ class SessionStreams:
 
 
 def read_session(path: str | Path, config: Config, robot: RobotModel | None = None,
-                 time_offset: float | None = None, joint_latency: float | None = None) -> Samples:
+                 time_offset: float | None = None, joint_latency: float | None = None, *,
+                 batched: bool = True) -> Samples:
     """Validated, time-aligned samples from a session file.
 
     Args:
@@ -118,6 +119,8 @@ def read_session(path: str | Path, config: Config, robot: RobotModel | None = No
             ``time_offset``); None: ``config.time.offset``.
         joint_latency: how long joint states lag the real joints [s]
             (calib.yaml's ``joint_latency``); None: ``config.time.joint_latency``.
+        batched: decode CDR streams per layout group (``io.cdrbatch``); False:
+            rosbags per message (the same result, slower).
 
     Returns:
         One sample per accepted device pose; ``report`` holds every rejection.
@@ -126,12 +129,15 @@ def read_session(path: str | Path, config: Config, robot: RobotModel | None = No
         SessionError: the path is missing or not a readable bag, or it yields
             no usable device pose.
     """
-    streams = read_streams(path, config, robot)
+    streams = read_streams(path, config, robot, batched=batched)
     return align(streams, config, time_offset, joint_latency)
 
 
-def read_streams(path: str | Path, config: Config, robot: RobotModel | None = None) -> SessionStreams:
+def read_streams(path: str | Path, config: Config, robot: RobotModel | None = None, *,
+                 batched: bool = True) -> SessionStreams:
     """Decode, validate, sort and de-duplicate a session's streams (no alignment yet).
+
+    ``batched``: see ``read_session``.
 
     Raises:
         SessionError: the path is missing or not a readable bag, it has no
@@ -157,7 +163,7 @@ def read_streams(path: str | Path, config: Config, robot: RobotModel | None = No
     lag: dict[str, float] = {}
 
     device_values = _decode(raw[topics.device_pose], topics.device_pose, deserialize, report, msgs.pose_from_msg,
-                            vcfg, log_minus_stamp=lag)
+                            vcfg, log_minus_stamp=lag, batched=batched)
     if not device_values:
         raise SessionError(
             f"{path}: no usable device pose on {topics.device_pose} "
@@ -171,19 +177,19 @@ def read_streams(path: str | Path, config: Config, robot: RobotModel | None = No
     if robot is not None:
         known = frozenset(robot.joint_names)
         joint_values = _decode(raw[topics.joint_states], topics.joint_states, deserialize, report,
-                               msgs.joints_from_msg, vcfg, known, log_minus_stamp=lag)
+                               msgs.joints_from_msg, vcfg, known, log_minus_stamp=lag, batched=batched)
         if joint_values:
             joints = _order(joint_values, topics.joint_states, report, vcfg)
         else:
             report.add(topics.joint_states, float("nan"), Reason.NO_MESSAGES,
                        "no usable joint state: every joint keeps its standing pose")
         odom_values = _decode(raw[topics.odom], topics.odom, deserialize, report, msgs.pose_from_msg, vcfg,
-                              log_minus_stamp=lag)
+                              log_minus_stamp=lag, batched=batched)
         if odom_values:
             odom = _order(odom_values, topics.odom, report, vcfg)
     else:
         mount_values = _decode(raw[topics.mount_pose], topics.mount_pose, deserialize, report, msgs.pose_from_msg,
-                               vcfg, log_minus_stamp=lag)
+                               vcfg, log_minus_stamp=lag, batched=batched)
         if not mount_values:
             raise SessionError(
                 f"{path}: the config has no robot.urdf and the session has no usable "
@@ -364,6 +370,8 @@ def _read_raw(path: Path, wanted: dict[str, str], report: InputReport) -> tuple[
     if is2:
         def deserialize(data: bytes, typename: str) -> object:
             return typestore.deserialize_cdr(data, typename)
+
+        deserialize.cdr = True  # type: ignore[attr-defined]
     else:
         def deserialize(data: bytes, typename: str) -> object:
             return typestore.deserialize_ros1(data, typename)
@@ -372,8 +380,12 @@ def _read_raw(path: Path, wanted: dict[str, str], report: InputReport) -> tuple[
 
 def _decode(raw: _Raw, topic: str, deserialize: Deserializer, report: InputReport,
             convert: Callable[[object], PoseValue | JointValue], vcfg: ValidationConfig,
-            known: frozenset[str] | None = None, log_minus_stamp: dict[str, float] | None = None) -> list:
+            known: frozenset[str] | None = None, log_minus_stamp: dict[str, float] | None = None,
+            batched: bool = True) -> list:
     """Decoded, validated values of a topic in arrival order; failures counted.
+
+    ``batched``: CDR payloads decoded per layout group (``io.cdrbatch``),
+    rosbags' per-message decoder for the rest; False: all per message.
 
     ``log_minus_stamp`` (when given) receives the median of bag log time minus
     header stamp over the accepted values, under the topic.
@@ -383,9 +395,13 @@ def _decode(raw: _Raw, topic: str, deserialize: Deserializer, report: InputRepor
     is_joint = raw.expected == msgs.JOINT_STATE
     check_pose = validate.check_pose
     check_joints = validate.check_joints
-    for log_time, data, _conn in raw.items:
+    batch: list = [None] * len(raw.items)
+    if getattr(deserialize, "cdr", False) and batched:
+        batch = cdrbatch.decode_batch([data for _, data, _ in raw.items], raw.expected, deserialize)
+    for (log_time, data, _conn), value in zip(raw.items, batch, strict=True):
         try:
-            value = convert(deserialize(data, raw.expected))
+            if value is None:
+                value = convert(deserialize(data, raw.expected))
         except _DECODE_ERRORS as exc:
             report.add(topic, log_time, Reason.MALFORMED,
                        f"not a valid {raw.expected} ({type(exc).__name__}: {' '.join(str(exc).split())[:80]})")
