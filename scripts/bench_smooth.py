@@ -12,7 +12,13 @@ by default, the strap slipping by about 2 degrees), measured in the same run:
   prediction is timed separately and not counted).
 
 Both start from the session already read into samples (reading it is timed
-and printed apart: it is common to both). Throughput is session seconds per
+and printed apart: it is common to both). Reading is measured both ways in
+the same run: rosbags' decoder message by message (``batched=False``) and the
+batched decoder (``io.cdrbatch``, the default), whole reads
+(``io.session.read_streams``: bag, decoding, validation, ordering) and the
+decoding step alone (the same payloads), with their ratios; the two reads
+must give the same streams. End to end is what ``slamcal smooth`` does:
+read, the timing search, alignment, smoothing. Throughput is session seconds per
 wall second (best of ``--repeat`` runs); the ratio is Eq. 5's over
 smoothing's (how many times cheaper the closed form alone is). The horizontal
 footprint errors against the truth say what each buys. X's prior is the true
@@ -37,12 +43,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+from rosbags.highlevel import AnyReader
 
 import factors
 from estimator.config import Config
 from estimator.core.kinematics import RobotModel
+from estimator.io import cdrbatch
+from estimator.io import messages as msgs
 from estimator.io.calibfile import read_calibration
-from estimator.io.session import read_session
+from estimator.io.session import read_session, read_streams
 from estimator.sim.metrics import horizontal_errors
 from estimator.sim.simulate import SimOptions, load_truth, simulate
 from estimator.solve import graph as g
@@ -69,6 +78,43 @@ def eq5_alone(map_T_footprint: np.ndarray, map_T_device: np.ndarray, floor: np.n
                                         pivot="device", project=False)
 
 
+def _reading(session: Path, config: Config, repeat: int) -> list[str]:
+    """Reading per message against batched, in this run: lines to print."""
+    robot = RobotModel(config.robot)
+    t_slow, slow = _best(lambda: read_streams(session, config, robot, batched=False), repeat)
+    t_fast, fast = _best(lambda: read_streams(session, config, robot, batched=True), repeat)
+    same = all(np.array_equal(getattr(slow, s).stamps, getattr(fast, s).stamps)
+               for s in ("device", "joints", "odom") if getattr(slow, s) is not None)
+    same = same and slow.report.counts == fast.report.counts
+    wanted = {config.topics.device_pose: msgs.POSE_STAMPED, config.topics.joint_states: msgs.JOINT_STATE,
+              config.topics.odom: msgs.ODOMETRY}
+    payloads: dict[str, list[bytes]] = {t: [] for t in wanted}
+    with AnyReader([session], default_typestore=msgs.TYPESTORE) as reader:
+        conns = [c for c in reader.connections if wanted.get(c.topic) == c.msgtype]
+        for conn, _, raw in reader.messages(connections=conns):
+            payloads[conn.topic].append(bytes(raw))
+    ts = msgs.TYPESTORE
+    convert = {msgs.POSE_STAMPED: msgs.pose_from_msg, msgs.ODOMETRY: msgs.pose_from_msg,
+               msgs.JOINT_STATE: msgs.joints_from_msg}
+
+    def per_message():
+        return [[convert[wanted[t]](ts.deserialize_cdr(p, wanted[t])) for p in ps] for t, ps in payloads.items()]
+
+    def batched():
+        return [cdrbatch.decode_batch(ps, wanted[t], ts.deserialize_cdr) for t, ps in payloads.items()]
+
+    d_slow, _ = _best(per_message, repeat)
+    d_fast, values = _best(batched, repeat)
+    n = sum(len(ps) for ps in payloads.values())
+    left = sum(v is None for vs in values for v in vs)
+    return [
+        f"reading: per message (rosbags) {t_slow:.2f} s, batched {t_fast:.2f} s: {t_slow / max(t_fast, 1e-9):.1f}x "
+        f"faster (same streams and rejections: {'yes' if same else 'NO'})",
+        f"decoding alone ({n} messages): per message {d_slow:.2f} s ({1e6 * d_slow / max(n, 1):.1f} us each), "
+        f"batched {d_fast:.3f} s: {d_slow / max(d_fast, 1e-9):.1f}x faster ({left} left to rosbags)",
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print throughputs, their ratio and the errors."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -89,6 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     samples = read_session(folder / "session", config, RobotModel(config.robot))
     t_read = time.perf_counter() - t0
+    read_rows = _reading(folder / "session", config, args.repeat)
     truth = load_truth(folder)
     idx = np.searchsorted(truth.stamps, samples.stamps)
     truth_T = truth.map_T_footprint[idx]
@@ -101,6 +148,9 @@ def main(argv: list[str] | None = None) -> int:
           f"({len(samples) / max(duration, 1e-9):.0f} Hz); {'reused' if reused else f'simulated in {t_sim:.1f} s'}, "
           f"read in {t_read:.1f} s "
           f"({duration / max(t_read, 1e-9):.0f}x real time, common to both methods)")
+
+    for line in read_rows:
+        print(line)
 
     t_smooth, result = _best(lambda: sm.smooth(samples, config, calibration), args.repeat)
     X = np.asarray(calibration.mount_T_device.matrix(), dtype=float)
@@ -125,8 +175,22 @@ def main(argv: list[str] | None = None) -> int:
     print(f"smoothing's parts: graph {info.get('build_s', 0):.2f} s, solve {info.get('solve_s', 0):.2f} s, "
           f"covariance {info.get('covariance_s', 0):.2f} s, per-frame {info.get('per_frame_s', 0):.2f} s "
           f"({info.get('keyframes', 0)} keyframes, {info.get('iterations', 0)} iterations)")
-    print(f"slamcal smooth end to end (read the session + smooth): {duration / max(t_read + t_smooth, 1e-9):.0f}x "
-          f"real time")
+    print(f"read the session + smooth: {duration / max(t_read + t_smooth, 1e-9):.0f}x real time")
+    robot = RobotModel(config.robot)
+
+    def end_to_end():
+        timed, timing = sm.read_timed_session(folder / "session", config, robot, calibration)
+        return sm.smooth(timed, config, calibration), timing
+
+    t0 = time.perf_counter()
+    timed, timing = sm.read_timed_session(folder / "session", config, robot, calibration)
+    t_timed = time.perf_counter() - t0
+    t_e2e, (e2e, _timing) = _best(end_to_end, 1)
+    same = len(e2e.stamps) == len(result.stamps) and np.array_equal(e2e.stamps, result.stamps)
+    diff = float(np.abs(e2e.map_T_footprint[:, :3, 3] - result.map_T_footprint[:, :3, 3]).max()) if same else math.nan
+    print(f"slamcal smooth end to end (read, timing search, align, smooth): {t_e2e:.2f} s, "
+          f"{duration / max(t_e2e, 1e-9):.0f}x real time (read + timing search + align {t_timed:.2f} s; "
+          f"{timing.summary()}; vs smoothing the plain read: max |dt| {diff:.2e} m)")
     print(f"ratio: Eq. 5 alone / smoothing throughput = {eq5_rate / smooth_rate:.1f} "
           f"(smoothing {smooth_rate:.0f}x real time; goal > {GOAL:.0f}x: {'met' if smooth_rate > GOAL else 'NOT met'})")
     return 0
