@@ -62,6 +62,7 @@ ROTATION_BLOCK = 20.0  # s: R_X may differ between such stretches (a tracker's s
 MAX_CANDIDATES = 5
 SHIFT_PRIOR_SIGMA = 30.0  # s: a very weak pull to the start that keeps unseen shifts defined
 MIN_OVERLAP = 5.0  # s: lags with less common time are not considered
+SHIFT_TOLERANCE = 1e-6  # s: a fit whose shifts moved less than this on two iterations in a row has converged
 
 
 @dataclass(frozen=True)
@@ -351,6 +352,9 @@ class PairProblem:
             restarts: int = 4) -> PairFit | None:
         """Robust Gauss-Newton over R_X (3 per block) and p (shifts = shifts0 + S p).
 
+        It stops once the shifts moved less than ``SHIFT_TOLERANCE`` on two
+        iterations in a row (or everything stands still), else after ``iterations``.
+
         Returns None when too few pairs lie inside the robot streams or the
         device does not turn.
         """
@@ -372,6 +376,7 @@ class PairProblem:
         dB = self.pairs.dB[ok]
         p = np.zeros(n_p)
         converged = False
+        settled = False
         for _ in range(iterations):
             shifts = shifts0 + S @ p
             dA, _ = self.chords(shifts, ok)
@@ -407,9 +412,13 @@ class PairProblem:
             dp_step = np.clip(step[n_x:], -margin, margin)
             R_X = quat_mul(R_X, quat_exp(step[:n_x].reshape(B, 3)))
             p = p + dp_step
-            if np.max(np.abs(dp_step), initial=0.0) < 1e-6 and np.max(np.abs(step[:n_x])) < 1e-9:
+            still = np.max(np.abs(dp_step), initial=0.0) < SHIFT_TOLERANCE
+            if still and (np.max(np.abs(step[:n_x])) < 1e-9 or settled):
+                # The shifts are what is estimated: once they stand still, the R_X of blocks the
+                # motion hardly constrains may go on wandering without moving them.
                 converged = True
                 break
+            settled = still
             if np.max(np.abs(p), initial=0.0) > margin and restarts > 0:
                 # The answer left the pairs chosen for it: start again from there.
                 return self.fit(shifts0 + S @ p, S, iterations, R_X, restarts - 1)
