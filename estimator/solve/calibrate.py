@@ -35,7 +35,7 @@ from estimator.config import Config
 from estimator.core import poses
 from estimator.core.calibration import PARAMETERS, Calibration, covariance_in_mount_axes
 from estimator.core.samples import Samples
-from estimator.errors import CalibrationError, UndeterminedError
+from estimator.errors import CalibrationError, ConfigError, UndeterminedError
 from estimator.io.calibfile import write_calibration
 from estimator.solve.pairs import MotionPairs, keyframes, odometry_scales, rescale_odometry, select_pairs
 from factors.world import world_error, world_factor
@@ -608,13 +608,35 @@ def undetermined_message(calibration: Calibration) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of `slamcal calibrate`."""
-    parser.add_argument("session", type=Path, help="recorded session: rosbag2 folder (MCAP or SQLite3) or ROS 1 .bag")
+    parser.add_argument("session", type=Path, nargs="+",
+                        help="recorded session: rosbag2 folder (MCAP or SQLite3) or ROS 1 .bag; several: one result "
+                        "each")
     parser.add_argument("--config", "-c", type=Path, required=True, help="slamcal config YAML")
-    parser.add_argument("--out", "-o", type=Path, required=True, help="calib.yaml to write")
+    parser.add_argument("--out", "-o", type=Path, required=True,
+                        help="calib.yaml to write; several sessions: a folder, NAME.yaml each")
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="several sessions: N at a time, one per worker process (default 1)")
 
 
 def main(args: argparse.Namespace) -> int:
-    """`slamcal calibrate SESSION --config C --out calib.yaml`."""
+    """`slamcal calibrate SESSION... --config C --out calib.yaml` (several sessions: ``solve.many``)."""
+    from estimator.solve import many
+
+    sessions = list(args.session) if isinstance(args.session, list) else [args.session]
+    if len(sessions) == 1:
+        return main_one(argparse.Namespace(**{**vars(args), "session": sessions[0]}))
+    Config.from_yaml(args.config)  # a bad config is one error, not one per session
+    names = many.session_names(sessions)
+    if args.out.exists() and not args.out.is_dir():
+        raise ConfigError(f"--out {args.out}: several sessions write a folder, and this is a file")
+    args.out.mkdir(parents=True, exist_ok=True)
+    runs = [argparse.Namespace(**{**vars(args), "session": path, "out": args.out / f"{name}.yaml"})
+            for path, name in zip(sessions, names, strict=True)]
+    return many.run_sessions(main_one, runs, args.jobs, "calibrate")
+
+
+def main_one(args: argparse.Namespace) -> int:
+    """`slamcal calibrate` of one session."""
     from estimator.core.kinematics import RobotModel
 
     config = Config.from_yaml(args.config)

@@ -391,18 +391,45 @@ def write_tum_trajectory(result: SmoothResult, path: str | Path) -> Path:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``slamcal smooth``."""
-    parser.add_argument("session", type=Path, help="the session (rosbag2 folder or file, or a ROS 1 .bag)")
+    parser.add_argument("session", type=Path, nargs="+",
+                        help="the session (rosbag2 folder or file, or a ROS 1 .bag); several: one result each")
     parser.add_argument("--config", type=Path, required=True, help="the slamcal config (robot, noise, ...)")
     parser.add_argument("--calibration", type=Path,
                         help="calib.yaml: X's prior (default: the config's extrinsic_guess, broad)")
-    parser.add_argument("--out", type=Path, required=True, help="traj.tum to write (the footprint in map)")
+    parser.add_argument("--out", type=Path, required=True,
+                        help="traj.tum to write (the footprint in map); several sessions: a folder, NAME.tum each")
     parser.add_argument("--no-adjust", action="store_true",
                         help="the uncorrected footprint: the calibration's X only, no smoothing or floor alignment")
-    parser.add_argument("--bag", type=Path, help="also write rosbag2 MCAP with /footprint/pose and /calibration")
+    parser.add_argument("--bag", type=Path, help="also write rosbag2 MCAP with /footprint/pose and /calibration "
+                        "(several sessions: a folder, NAME each)")
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="several sessions: N at a time, one per worker process (default 1)")
 
 
 def main(args: argparse.Namespace) -> int:
-    """``slamcal smooth``."""
+    """``slamcal smooth``: one session, or several (``--jobs``; ``solve.many``)."""
+    from estimator.solve import many
+
+    sessions = list(args.session) if isinstance(args.session, list) else [args.session]
+    if len(sessions) == 1:
+        return main_one(argparse.Namespace(**{**vars(args), "session": sessions[0]}))
+    Config.from_yaml(args.config)  # a bad config is one error, not one per session
+    names = many.session_names(sessions)
+    if args.out.exists() and not args.out.is_dir():
+        raise ConfigError(f"--out {args.out}: several sessions write a folder, and this is a file")
+    if args.bag is not None and args.bag.exists() and not args.bag.is_dir():
+        raise ConfigError(f"--bag {args.bag}: several sessions write a folder, and this is a file")
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.bag is not None:
+        args.bag.mkdir(parents=True, exist_ok=True)
+    runs = [argparse.Namespace(**{**vars(args), "session": path, "out": args.out / f"{name}.tum",
+                                  "bag": None if args.bag is None else args.bag / name})
+            for path, name in zip(sessions, names, strict=True)]
+    return many.run_sessions(main_one, runs, args.jobs, "smooth")
+
+
+def main_one(args: argparse.Namespace) -> int:
+    """``slamcal smooth`` of one session."""
     config = Config.from_yaml(args.config)
     if config.robot.urdf is None:
         raise ConfigError(f"{args.config}: smoothing needs robot.urdf (the footprint comes from the kinematics)")
@@ -429,5 +456,5 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["SmoothResult", "add_arguments", "main", "smooth", "smooth_floor", "solve_keyframes", "write_bag",
-           "write_tum_trajectory"]
+__all__ = ["SmoothResult", "add_arguments", "main", "main_one", "smooth", "smooth_floor", "solve_keyframes",
+           "write_bag", "write_tum_trajectory"]
