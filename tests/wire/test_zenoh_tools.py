@@ -188,6 +188,42 @@ def test_replay_record_round_trip_loses_nothing(tmp_path, peers, storage):
     assert not (recorded.path / ".partial").exists()
 
 
+def test_replay_at_full_speed_loses_nothing_to_a_slow_subscriber_when_it_closes(tmp_path, peers):
+    """A subscriber slower than replay: the tail still queued when replay returns gets out before the close."""
+    a, _, ep = peers
+    names = [f"joint_{k:03d}" for k in range(400)]  # ~7 kB a message: megabytes queue up behind the subscriber
+    rng = np.random.default_rng(1)
+    n = 1500
+    with SessionWriter(tmp_path / "in") as w:
+        for i in range(n):
+            t = 1000.0 + i * 0.01
+            w.write_raw("/joint_states", msgs.JOINT_STATE, t, msgs.encode_joint_state(t, names, rng.normal(size=400)))
+    keys = zio.Keys("slamcal")
+    got = {"n": 0, "last": time.monotonic()}
+
+    def slow(_sample):  # ~300 us a message: far slower than a replay at full speed
+        got["n"] += 1
+        got["last"] = time.monotonic()
+        until = time.perf_counter() + 300e-6
+        while time.perf_counter() < until:
+            pass
+
+    sub = a.declare_subscriber(keys.all, slow)
+    b = zio.open_session(NO_SCOUTING, connect=[ep])
+    try:
+        result = zt.replay(tmp_path / "in", keys, 0.0, b, wait_subscribers=5.0)
+    finally:
+        zio.close_quietly(b)  # what the command does next
+    sent = sum(result.counts.values())
+    deadline = time.monotonic() + 30
+    while got["n"] < sent and time.monotonic() < deadline and time.monotonic() - got["last"] < 2.0:
+        time.sleep(0.05)
+    zio.close_quietly(sub)
+    assert sent == n
+    assert got["n"] == sent, f"{sent - got['n']} of {sent} lost (flushed {result.flushed:.2f} s)"
+    assert result.flushed >= zt.FLUSH_MIN
+
+
 def test_replay_keeps_the_session_timing(tmp_path, peers):
     a, b, _ = peers
     session = write_session(tmp_path / "in", n=26, dt=0.02)  # 0.5 s of session
