@@ -62,6 +62,7 @@ ROTATION_BLOCK = 20.0  # s: R_X may differ between such stretches (a tracker's s
 MAX_CANDIDATES = 5
 SHIFT_PRIOR_SIGMA = 30.0  # s: a very weak pull to the start that keeps unseen shifts defined
 MIN_OVERLAP = 5.0  # s: lags with less common time are not considered
+SCREEN_ITERATIONS = 3  # Gauss-Newton iterations that rank the coarse candidates; the best one goes on to the end
 SHIFT_TOLERANCE = 1e-6  # s: a fit whose shifts moved less than this on two iterations in a row has converged
 
 
@@ -271,6 +272,8 @@ class PairFit:
         median: median rotation residual of the pairs [rad].
         valid_pairs: how many device pairs the robot side answered.
         converged: the Gauss-Newton steps became negligible within the iterations.
+        resume: where the Gauss-Newton stood (start shifts, p, iterations done, restarts left,
+            shifts settled): ``PairProblem.fit(..., resume=)`` goes on from there exactly.
     """
 
     shifts: np.ndarray
@@ -279,6 +282,7 @@ class PairFit:
     median: float
     valid_pairs: int
     converged: bool
+    resume: tuple | None = None
 
     @property
     def mean_R_X(self) -> np.ndarray:
@@ -349,11 +353,15 @@ class PairProblem:
         return None if q is None else np.tile(q, (self.n_blocks, 1))
 
     def fit(self, shifts0: np.ndarray, S: np.ndarray, iterations: int = 12, R_X0: np.ndarray | None = None,
-            restarts: int = 4) -> PairFit | None:
+            restarts: int = 4, resume: PairFit | None = None) -> PairFit | None:
         """Robust Gauss-Newton over R_X (3 per block) and p (shifts = shifts0 + S p).
 
         It stops once the shifts moved less than ``SHIFT_TOLERANCE`` on two
         iterations in a row (or everything stands still), else after ``iterations``.
+        ``resume``: an earlier fit of this problem stopped short (fewer
+        iterations): go on from where it stood, to the same answer as one
+        uninterrupted fit of ``iterations`` in all (``shifts0``, ``R_X0``,
+        ``restarts`` are its).
 
         Returns None when too few pairs lie inside the robot streams or the
         device does not turn.
@@ -361,6 +369,13 @@ class PairProblem:
         n_p = S.shape[1]
         B = self.n_blocks
         n_x = 3 * B
+        done = 0
+        settled = False
+        p = np.zeros(n_p)
+        if resume is not None and resume.resume is not None:
+            shifts0, p0, done, restarts, settled = resume.resume
+            p = p0.copy()
+            R_X0 = resume.R_X
         # The pairs the robot side answers, with a margin for the shift to move.
         margin = 0.3
         ok = np.ones(len(self.ta), dtype=bool)
@@ -374,10 +389,9 @@ class PairProblem:
             return None
         blk = self.block[ok]
         dB = self.pairs.dB[ok]
-        p = np.zeros(n_p)
         converged = False
-        settled = False
-        for _ in range(iterations):
+        for _ in range(max(0, iterations - done)):
+            done += 1
             shifts = shifts0 + S @ p
             dA, _ = self.chords(shifts, ok)
             Rk = R_X[blk]
@@ -422,13 +436,16 @@ class PairProblem:
             if np.max(np.abs(p), initial=0.0) > margin and restarts > 0:
                 # The answer left the pairs chosen for it: start again from there.
                 return self.fit(shifts0 + S @ p, S, iterations, R_X, restarts - 1)
+        if done == 0:  # resumed after the last iteration: nothing moved
+            return resume
         shifts = shifts0 + S @ p
         r = self.residuals(shifts, R_X, ok)
         norm = np.linalg.norm(r, axis=1)
         med = float(np.median(norm))
         w = _huber_weights(norm, med)
         cov = self._sandwich(Jx, Jp, r, w, ok, blk, n_p)
-        return PairFit(shifts, R_X, cov, med, int(ok.sum()), converged)
+        return PairFit(shifts, R_X, cov, med, int(ok.sum()), converged,
+                       None if converged else (shifts0, p.copy(), done, restarts, settled))
 
     def _normal_equations(self, Jx: np.ndarray, Jp: np.ndarray, r: np.ndarray, w: np.ndarray, blk: np.ndarray,
                           n_p: int) -> tuple[np.ndarray, np.ndarray]:
@@ -538,9 +555,16 @@ def search_offset(device: RotationTrack, robot: RobotSide, time_cfg: TimeConfig,
     S = np.ones((len(robot.tracks), 1))
     fits = []
     for s in starts:
-        fit = problem.fit(np.full(len(robot.tracks), s), S)
+        # Every candidate a few iterations only: enough to rank them (a wrong peak stays far worse).
+        fit = problem.fit(np.full(len(robot.tracks), s), S, iterations=SCREEN_ITERATIONS if len(starts) > 1 else 12)
         if fit is not None:
             fits.append(fit)
+    if fits and len(starts) > 1:
+        best = _best_fit(problem, fits)
+        if best.resume is not None:  # the winner alone refined to the end, as if never stopped
+            fits = [problem.fit(best.shifts, S, iterations=12, resume=best) or best]
+        else:
+            fits = [best]
     if not fits:
         return (OffsetEstimate(prior_shift, None, False, best_corr,
                                reason="the robot streams answer too few of the device's motions at any offset",
