@@ -204,7 +204,7 @@ def decode_batch(payloads: Sequence[bytes], msgtype: str,
         values: list[PoseValue | JointValue] = []
         if msgtype == msgs.JOINT_STATE:
             names = reference.names  # type: ignore[union-attr]
-            values = [JointValue(seconds[k], names, numbers[k].copy(), exact[k]) for k in range(len(members))]
+            values = [JointValue(seconds[k], names, row, exact[k]) for k, row in enumerate(numbers)]
         else:
             frame = reference.frame_id  # type: ignore[union-attr]
             child = reference.child_frame_id  # type: ignore[union-attr]
