@@ -25,6 +25,7 @@ COMMANDS = [
     ("replay", "estimator.wire.replay", "publish a session over Zenoh with its timing"),
     ("record", "estimator.wire.record", "write what is on the slamcal keys to rosbag2 MCAP"),
     ("echo", "estimator.wire.echo", "print decoded messages on a Zenoh key"),
+    ("dashboard", "estimator.wire.dashboard", "the live web page of one robot or a fleet, over Zenoh"),
     ("import", "estimator.timing.importing", "two plain trajectories (TUM or CSV) into a session"),
 ]
 
