@@ -399,10 +399,10 @@ def serve(fleet: Fleet, options: DashboardOptions, stop: threading.Event,
 
 async def _serve(fleet: Fleet, options: DashboardOptions, stop: threading.Event,
                  on_ready: Callable[[str], None] | None) -> None:
-    runner = web.AppRunner(make_app(fleet, options), access_log=None, handle_signals=False)
+    runner = web.AppRunner(make_app(fleet, options), access_log=None, handle_signals=False, shutdown_timeout=1.0)
     await runner.setup()
     try:
-        site = web.TCPSite(runner, options.host, options.port, shutdown_timeout=1.0)
+        site = web.TCPSite(runner, options.host, options.port)
         try:
             await site.start()
         except OSError as exc:
