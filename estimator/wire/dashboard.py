@@ -380,7 +380,7 @@ async def _push(ws: web.WebSocketResponse, page: _Page, fleet: Fleet) -> None:
         page.changed.clear()
         try:
             await asyncio.wait_for(page.changed.wait(), PUSH_PERIOD)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             pass
 
 
@@ -389,6 +389,9 @@ def serve(fleet: Fleet, options: DashboardOptions, stop: threading.Event,
     """Serve the page until ``stop`` is set (in this thread, with its own event loop).
 
     Args:
+        fleet: what the page shows (fed by a ``Listener``).
+        options: where to serve and the token.
+        stop: set it to stop.
         on_ready: called with the page's URL once it listens.
 
     Raises:
@@ -433,7 +436,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
     parser.add_argument("--listen", action="append", default=[], metavar="EP",
                         help="Zenoh endpoint to listen on, for daemons to connect to (repeatable)")
-    parser.add_argument("--no-multicast", action="store_true", help="no multicast scouting (only the explicit endpoints)")
+    parser.add_argument("--no-multicast", action="store_true",
+                        help="no multicast scouting (only the explicit endpoints)")
     parser.add_argument("--zenoh-config", type=Path, metavar="FILE",
                         help="a Zenoh JSON5 configuration file (TLS, authentication, router); --connect / --listen "
                              "apply on top")

@@ -17,8 +17,9 @@ each daemon publishes and to its inputs, and keeps, per robot prefix:
   every ``DRIFT_STEP_S`` s of wall-clock time, as heard);
 - the last status JSON (``<prefix>/status``) and when it came (daemon
   restarts show as ``uptime_s`` going back);
-- per input stream: arrivals, the newest header stamp and how long ago it
-  came;
+- per input stream (when the dashboard hears the inputs: it is connected to
+  their publishers, or through a router): arrivals, the last header stamp
+  and how long ago it came;
 - the last capture guidance JSON (``<prefix>/capture``).
 
 Top-down view. The footprint is in the device's map, which may be y-up (a
@@ -174,7 +175,7 @@ class Stream:
 
     count: int = 0
     arrived: float | None = None  # time.time() of the last arrival
-    stamp: float | None = None  # its header stamp [s]
+    stamp: float | None = None  # the header stamp of the last arrival [s] (of a device pose with finite values)
 
 
 @dataclass
@@ -382,8 +383,9 @@ class Fleet:
 
     def _on_device_pose(self, robot: Robot, msg: Any, now: float) -> None:
         v = msgs.pose_from_msg(msg)
-        self._stream(robot, DEVICE, v.stamp, now)
-        if _finite(v.translation, v.quat_xyzw) and np.linalg.norm(v.quat_xyzw) > 1e-9:
+        good = _finite(v.translation, v.quat_xyzw) and np.linalg.norm(v.quat_xyzw) > 1e-9
+        self._stream(robot, DEVICE, v.stamp if good else None, now)  # the daemon rejects it: its stamp neither
+        if good:
             robot.device = {"stamp": v.stamp, "frame": v.frame_id, "t": v.translation, "q": v.quat_xyzw}
 
     def _on_joint_states(self, robot: Robot, msg: Any, now: float) -> None:
@@ -398,7 +400,7 @@ class Fleet:
         s.count += 1
         s.arrived = now
         if stamp is not None and math.isfinite(stamp):
-            s.stamp = stamp if s.stamp is None else max(s.stamp, stamp)  # the newest: out-of-order ones don't count
+            s.stamp = stamp
 
     def _on_calibration(self, robot: Robot, value: tuple[Any, Any], now: float) -> None:
         msg, timing = value
@@ -510,6 +512,7 @@ class Fleet:
         """Everything the robot view shows, or None for an unknown prefix.
 
         Args:
+            prefix: the robot's prefix.
             track_after: (epoch, id) of the last trajectory point the client has:
                 only newer points are sent (all of them for another epoch, ``reset``).
             drift_after: id of the last drift point the client has (likewise).
@@ -529,7 +532,8 @@ class Fleet:
                   for p in robot.track if p["id"] > last_id]
         drift_reset = drift_after is None
         drift_last = -1 if drift_reset else drift_after
-        drift = [[d["id"], round(d["at"], 3), d["d"], d["std"], d["stamp"]] for d in robot.drift if d["id"] > drift_last]
+        drift = [[d["id"], round(d["at"], 3), d["d"], d["std"], d["stamp"]]
+                 for d in robot.drift if d["id"] > drift_last]
         device = None
         if robot.device is not None:
             d = robot.device

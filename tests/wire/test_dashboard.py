@@ -78,8 +78,9 @@ def _grid_bytes(width: int, height: int, resolution: float, origin: tuple[float,
         header=T["std_msgs/msg/Header"](stamp=msgs.stamp_of(5.0), frame_id="map"),
         info=T["nav_msgs/msg/MapMetaData"](
             map_load_time=msgs.stamp_of(5.0), resolution=resolution, width=width, height=height,
-            origin=T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=origin[0], y=origin[1], z=0.0),
-                                               orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0))),
+            origin=T["geometry_msgs/msg/Pose"](
+                position=T["geometry_msgs/msg/Point"](x=origin[0], y=origin[1], z=0.0),
+                orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0))),
         data=data)
     return bytes(msgs.TYPESTORE.serialize_cdr(msg, msgs.OCCUPANCY_GRID))
 
@@ -124,8 +125,8 @@ def test_the_fleet_hears_each_robot_under_the_pattern_and_only_those():
         time.sleep(0.2)
         cov = np.diag([1e-4, 4e-4, 9e-4, 1e-6, 1e-6, 1e-6])
         for k in range(3):
-            put("fleet/r1/footprint/pose",
-                msgs.encode_pose_with_covariance(10.0 + k, "map", np.array([1.0 + k, 0.2, -2.0]), np.array([0, 0, 0, 1.0]), cov))
+            put("fleet/r1/footprint/pose", msgs.encode_pose_with_covariance(
+                10.0 + k, "map", np.array([1.0 + k, 0.2, -2.0]), np.array([0, 0, 0, 1.0]), cov))
         timing = {"time_offset_s": 0.05, "time_offset_std_s": 0.001, "source": "online"}
         q0 = np.array([0.0, 0.0, 0.0, 1.0])
         q1 = Rotation.from_rotvec([0.0, 0.0, 0.01]).as_quat()
@@ -237,7 +238,8 @@ def _get(port: int, path: str, headers: dict | None = None, method: str = "GET")
     return out
 
 
-async def _ws(port: int, headers: dict | None = None, want: tuple[str, ...] = ("hello", "fleet", "robot")) -> list[dict]:
+async def _ws(port: int, headers: dict | None = None,
+              want: tuple[str, ...] = ("hello", "fleet", "robot")) -> list[dict]:
     """The first messages a page viewing ``slamcal`` gets, until one of each type in ``want`` came."""
     async with aiohttp.ClientSession() as s:
         async with s.ws_connect(f"http://127.0.0.1:{port}/ws", headers=headers or {}) as ws:

@@ -554,7 +554,7 @@ function drawDrift() {
     ctx.strokeStyle = "#dde1e7"; ctx.beginPath(); ctx.moveTo(left, toY(0)); ctx.lineTo(W - right, toY(0)); ctx.stroke();
     for (const i of panel.idx) {
       const color = PARAM_COLORS[i];
-      ctx.fillStyle = color + "22";
+      ctx.fillStyle = color + "18";
       ctx.beginPath();
       app.drift.forEach((q, k) => { const x = toX(q[1]), y = toY(1e3 * (q[2][i] + q[3][i])); if (k) ctx.lineTo(x, y); else ctx.moveTo(x, y); });
       for (let k = app.drift.length - 1; k >= 0; k--) { const q = app.drift[k]; ctx.lineTo(toX(q[1]), toY(1e3 * (q[2][i] - q[3][i]))); }
