@@ -27,19 +27,35 @@ one run:
 Both peers and the daemon share this process (and its GIL): the bare hop
 pays the same, so the ratio is what the daemon adds.
 
+``--dashboard``: (a) again, in the same run, with a ``slamcal dashboard``
+process attached to the daemon (connected to its endpoint, subscribed to what
+it publishes, one page viewing the robot over a WebSocket, from a process of
+its own), with a bare subscriber process on the same keys instead (the
+control: what any one more subscriber costs) and with neither, in turn
+(``--dashboard-rounds`` of each); the daemon's latency with / without.
+
 Usage: python scripts/bench_daemon.py [--duration 3600] [--via daemon|estimator] [--rate 20]
-       [--poses 600] [--pace 30] [--seed 0] [--out DIR]
+       [--poses 600] [--pace 30] [--seed 0] [--out DIR] [--dashboard [--dashboard-rounds 3]]
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import collections
 import dataclasses
+import http.client
+import json
 import math
+import os
 import queue
+import subprocess
+import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -184,8 +200,14 @@ def _percentiles(ms: np.ndarray) -> tuple[float, float, float]:
 # ------------------------------------------------------------------ (a) latency
 
 
-def measure_latency(folder: Path, poses_n: int, pace: float) -> dict[str, Any]:
-    """Round trips pose -> footprint (the daemon) and ping -> pong (an echo peer), alternately."""
+def measure_latency(folder: Path, poses_n: int, pace: float,
+                    attach: Callable[[str, str], AbstractContextManager[Any]] | None = None) -> dict[str, Any]:
+    """Round trips pose -> footprint (the daemon) and ping -> pong (an echo peer), alternately.
+
+    ``attach(endpoint, prefix)``: a context entered once the daemon is up and
+    left after the round trips (``dashboard_attached``); what it yields is
+    returned as ``attached``.
+    """
     config = loopback(Config.from_yaml(folder / "config.yaml"))
     calibration = read_calibration(folder / "truth" / "extrinsic.yaml")
     samples = read_session(folder / "session", config)
@@ -206,7 +228,8 @@ def measure_latency(folder: Path, poses_n: int, pace: float) -> dict[str, Any]:
 
     estimator = OnlineEstimator(config, calibration)
     echo_ep = f"tcp/127.0.0.1:{zio.free_port()}"
-    with DaemonRun(config, estimator) as run:
+    with DaemonRun(config, estimator) as run, \
+            (attach(run.endpoint, run.keys.prefix) if attach else nullcontext()) as attached:
         echo = zio.open_session(config.zenoh, listen=[echo_ep])
         client = zio.open_session(config.zenoh, connect=[run.endpoint, echo_ep])
         entities: list[Any] = []
@@ -269,7 +292,165 @@ def measure_latency(folder: Path, poses_n: int, pace: float) -> dict[str, Any]:
         "in_daemon": status.get("latency_ms", {}),
         "keyframes": estimator.keyframes,
         "payloads": (len(pose_bytes[0]), len(reply)),
+        "attached": attached,
     }
+
+
+# ------------------------------------------------------------------ (a) with a dashboard attached
+
+
+def _get_json(port: int, path: str) -> Any:
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=2)
+    try:
+        conn.request("GET", path)
+        return json.loads(conn.getresponse().read())
+    finally:
+        conn.close()
+
+
+@contextmanager
+def dashboard_attached(endpoint: str, prefix: str) -> Iterator[dict[str, Any]]:
+    """``slamcal dashboard`` connected to the daemon, hearing it, and one page viewing the robot.
+
+    Yields a dict that counts the messages the page got, by type.
+    """
+    port = zio.free_port()
+    root = str(Path(__file__).resolve().parents[1])
+    env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, "-m", "estimator.cli", "dashboard", "--no-multicast",
+                             "--connect", endpoint, "--prefix", prefix, "--http", f"127.0.0.1:{port}"],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    got: dict[str, Any] = {"messages": collections.Counter()}
+    page: subprocess.Popen | None = None
+    try:
+        deadline = time.monotonic() + 30.0
+        while True:  # up, and hearing the daemon's status
+            if proc.poll() is not None:
+                raise RuntimeError(f"bench_daemon: slamcal dashboard exited: {proc.communicate()[1][-500:]}")
+            try:
+                if any(r["prefix"] == prefix and r["status_age_s"] is not None
+                       for r in _get_json(port, "/api/fleet")["robots"]):
+                    break
+            except OSError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError("bench_daemon: the dashboard never heard the daemon")
+            time.sleep(0.1)
+
+        # The page: a WebSocket client viewing the robot, in a process of its own (not on this one's GIL).
+        page = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--page-client",
+                                 f"http://127.0.0.1:{port}/ws", prefix],
+                                env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        if page.stdout.readline().strip() != "viewing":
+            raise RuntimeError("bench_daemon: the page client did not connect")
+        time.sleep(0.5)
+        yield got
+    finally:
+        if page is not None:
+            out, _ = page.communicate("", timeout=10.0)  # stdin closed: it prints its counts and ends
+            got["messages"].update(json.loads(out or "{}"))
+        proc.terminate()
+        try:
+            proc.wait(10.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def page_client(url: str, prefix: str) -> int:
+    """A dashboard page without a browser: view ``prefix`` until stdin closes, then print the messages by type."""
+    import aiohttp
+
+    counts: collections.Counter[str] = collections.Counter()
+
+    async def view() -> None:
+        loop = asyncio.get_running_loop()
+        closed = loop.run_in_executor(None, sys.stdin.read)
+        async with aiohttp.ClientSession() as s, s.ws_connect(url) as ws:
+            await ws.send_str(json.dumps({"type": "view", "prefix": prefix}))
+            print("viewing", flush=True)
+            while not closed.done():
+                try:
+                    msg = await ws.receive(timeout=0.2)
+                except TimeoutError:
+                    continue
+                if msg.type != aiohttp.WSMsgType.TEXT:
+                    break
+                counts[json.loads(msg.data)["type"]] += 1
+
+    asyncio.run(view())
+    print(json.dumps(counts), flush=True)
+    return 0
+
+
+@contextmanager
+def subscriber_attached(endpoint: str, prefix: str) -> Iterator[dict[str, Any]]:
+    """The control: a bare Zenoh subscriber process on the keys the dashboard hears, doing nothing with them."""
+    root = str(Path(__file__).resolve().parents[1])
+    env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--bare-subscriber", endpoint, prefix],
+                            env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        if proc.stdout.readline().strip() != "subscribed":
+            raise RuntimeError("bench_daemon: the bare subscriber did not come up")
+        time.sleep(0.5)
+        yield {}
+    finally:
+        proc.communicate("", timeout=10.0)
+
+
+def bare_subscriber(endpoint: str, prefix: str) -> int:
+    """Subscribe to what the dashboard subscribes to, count the samples, until stdin closes."""
+    from estimator.wire.fleet import KINDS
+
+    zs = zio.open_session(dataclasses.replace(Config().zenoh, multicast_scouting=False), connect=[endpoint])
+    heard = [0]
+    subs = [zs.declare_subscriber(f"{prefix}/{kind}", lambda s: heard.__setitem__(0, heard[0] + 1)) for kind in KINDS]
+    deadline = time.monotonic() + 10.0
+    while heard[0] == 0 and time.monotonic() < deadline:  # hearing the daemon (its status comes every 0.5 s)
+        time.sleep(0.05)
+    print("subscribed", flush=True)
+    sys.stdin.read()
+    zio.close_quietly(*subs, zs)
+    return 0
+
+
+def compare_dashboard(folder: Path, poses_n: int, pace: float, first: dict[str, Any],
+                      rounds_n: int) -> tuple[float, float]:
+    """(a) again with a dashboard attached, with a bare subscriber (the control) and with neither, in turn.
+
+    ``first``: the first round with neither. Returns the dashboard's ratios to neither (p50, p99).
+    """
+    names = ("neither", "a bare subscriber", "a dashboard")
+    attach = {"neither": None, "a bare subscriber": subscriber_attached, "a dashboard": dashboard_attached}
+    rounds: dict[str, list[np.ndarray]] = {name: [] for name in names}
+    rounds["neither"].append(first["daemon_ms"])
+    pushed: collections.Counter[str] = collections.Counter()
+    order = [n for _ in range(rounds_n) for n in names][1:]
+    for name in order:
+        lat = measure_latency(folder, poses_n, pace, attach[name])
+        rounds[name].append(lat["daemon_ms"])
+        if name == "a dashboard":
+            pushed.update(lat["attached"]["messages"])
+    print(f"(a) with a dashboard attached (slamcal dashboard connected to the daemon, one page viewing the robot from "
+          f"a process of its own), with a bare subscriber process instead (the control: any one more subscriber), "
+          f"and with neither; {rounds_n} rounds of each in turn, {poses_n} round trips each:")
+    print(f"    {'daemon (device pose -> footprint), with':<46} {'p50 [ms]':>9} {'p99 [ms]':>9} {'max [ms]':>9}")
+    stats = {}
+    for name in names:
+        ms = np.concatenate(rounds[name])
+        stats[name] = _percentiles(ms)
+        per_round = ", ".join(f"{np.percentile(r, 50):.3f}" for r in rounds[name])
+        print(f"    {name:<46} {stats[name][0]:>9.3f} {stats[name][1]:>9.3f} {stats[name][2]:>9.3f}"
+              f"   (p50 per round: {per_round})")
+    r50 = _ratio(stats["a dashboard"][0], stats["neither"][0])
+    r99 = _ratio(stats["a dashboard"][1], stats["neither"][1])
+    c50 = _ratio(stats["a bare subscriber"][0], stats["neither"][0])
+    c99 = _ratio(stats["a bare subscriber"][1], stats["neither"][1])
+    print(f"    ratio with a dashboard / neither: p50 {r50:.2f}x, p99 {r99:.2f}x (a bare subscriber / neither: "
+          f"p50 {c50:.2f}x, p99 {c99:.2f}x); the page got {sum(pushed.values())} messages "
+          f"({', '.join(f'{k} {n}' for k, n in sorted(pushed.items()))})")
+    return r50, r99
 
 
 # ------------------------------------------------------------------ (b) solver cost
@@ -359,7 +540,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pace", type=float, default=30.0, help="(a): device poses per second (0: back to back)")
     parser.add_argument("--seed", type=int, default=0, help="simulator seed")
     parser.add_argument("--out", type=Path, default=None, help="folder for the sessions (default: a temp folder)")
+    parser.add_argument("--dashboard", action="store_true",
+                        help="(a) also with a slamcal dashboard attached, alternately with and without")
+    parser.add_argument("--dashboard-rounds", type=int, default=3, metavar="N",
+                        help="--dashboard: rounds of (a) with a dashboard, with a bare subscriber and with neither "
+                             "(default 3 each)")
+    parser.add_argument("--page-client", nargs=2, metavar=("URL", "PREFIX"), help=argparse.SUPPRESS)
+    parser.add_argument("--bare-subscriber", nargs=2, metavar=("EP", "PREFIX"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.page_client:
+        return page_client(*args.page_client)
+    if args.bare_subscriber:
+        return bare_subscriber(*args.bare_subscriber)
     out = args.out or Path(tempfile.mkdtemp(prefix="slamcal-bench-daemon-"))
     rss_process = rss_mb()
 
@@ -382,6 +574,8 @@ def main(argv: list[str] | None = None) -> int:
     lat_p50, lat_p99 = _ratio(d50, b50), _ratio(d99, b99)
     print(f"    ratio daemon / bare hop: p50 {lat_p50:.2f}x, p99 {lat_p99:.2f}x "
           f"(the daemon adds {d50 - b50:.3f} ms at p50)")
+    dash_ratios = (compare_dashboard(lat_folder, args.poses, args.pace, lat, args.dashboard_rounds)
+                   if args.dashboard else None)
 
     # (b)
     folder, reused = session_folder(out, args.seed, args.duration)
@@ -428,8 +622,10 @@ def main(argv: list[str] | None = None) -> int:
     growth = f"{r1 - r_mid:+.1f} MB" if r_mid is not None else "n/a"
     print(f"(c) resident memory (VmRSS): process start {rss_process:.1f} MB; (b) start {r0:.1f} MB, after its first "
           f"{window:.0f} s {mid}, end {r1:.1f} MB: end / start {_ratio(r1, r0):.3f}, end - after first window {growth}")
+    dash = "" if dash_ratios is None else (f"; latency with / without a dashboard p50 {dash_ratios[0]:.2f}x "
+                                           f"p99 {dash_ratios[1]:.2f}x")
     print(f"ratios: latency daemon / bare hop p50 {lat_p50:.2f}x p99 {lat_p99:.2f}x; solver update last / first "
-          f"wall {upd_ratio:.2f} cpu {_ratio(c1.mean(), c0.mean()):.2f}; memory end / start {_ratio(r1, r0):.3f}")
+          f"wall {upd_ratio:.2f} cpu {_ratio(c1.mean(), c0.mean()):.2f}; memory end / start {_ratio(r1, r0):.3f}{dash}")
     return 0
 
 

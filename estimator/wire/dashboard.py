@@ -58,6 +58,7 @@ import zenoh.ext
 from aiohttp import WSMsgType, web
 
 from estimator.config import Config
+from estimator.core.plain import to_plain
 from estimator.errors import ConfigError
 from estimator.wire import zenoh_io as zio
 from estimator.wire.common import config_from_args, install_stop_handlers
@@ -342,7 +343,11 @@ def make_app(fleet: Fleet, options: DashboardOptions, files: dict[str, bytes] | 
 
 
 def _dumps(doc: Any) -> str:
-    return json.dumps(doc, separators=(",", ":"), allow_nan=False)
+    """JSON text for a page (JSON has no NaN: any left become null)."""
+    try:
+        return json.dumps(doc, separators=(",", ":"), allow_nan=False)
+    except (ValueError, TypeError):
+        return json.dumps(to_plain(doc, nonfinite_as_none=True), separators=(",", ":"), allow_nan=False)
 
 
 async def _push(ws: web.WebSocketResponse, page: _Page, fleet: Fleet) -> None:

@@ -32,8 +32,11 @@ ellipse ``E^T C E`` (``E = [e1 e2]``, ``C`` the position block, map axes) and
 the heading's sigma that of the rotation about ``n``. The navigation pose
 (``<prefix>/pose``) is planar already: its x, y and yaw are used as they are.
 
-Every method takes the one lock; the Zenoh callbacks only decode and store,
-so that the dashboard drains its link at once and never backs up a daemon.
+The Zenoh callbacks only keep the latest sample of each robot and kind and
+count arrivals (no decoding on Zenoh's threads: the dashboard drains its link
+at once and never backs up a daemon); ``Fleet.process``, called by the
+readers (the web server's push loop, every ``dashboard.PUSH_PERIOD`` s),
+decodes and takes them in. Every method takes the one lock.
 """
 
 from __future__ import annotations
@@ -229,42 +232,71 @@ class Fleet:
         self.version = 0  # bumped when a robot appears
         self.samples = 0
         self.ignored = 0  # samples whose key names no robot kind
+        self._splits: dict[str, tuple[str, str]] = {}  # key -> (prefix, kind), ("", "") for none
+        self._pending: dict[tuple[str, str], tuple[bytes, bytes | None, float]] = {}
+        self._arrivals: collections.Counter[tuple[str, str]] = collections.Counter()
+        self._process_lock = threading.Lock()
 
     # ------------------------------------------------------------------ input (Zenoh threads)
 
     def on_sample(self, key: str, payload: bytes, attachment: bytes | None = None,
                   expected_kind: str | None = None) -> bool:
-        """One sample heard on Zenoh; False when its key is not one of a robot's (or is another subscriber's).
+        """One sample heard on Zenoh: kept as it came, for ``process``; False when it is not one of a robot's keys.
 
         ``expected_kind``: the kind the subscriber that heard it listens to;
         a key that classifies as another kind (``<p>/footprint/pose`` heard
         by a ``**/pose`` subscriber) is left to that kind's subscriber.
-        Undecodable payloads are counted on the robot, never raised.
+        Nothing is decoded here (Zenoh's thread goes back to the link at once):
+        per robot and kind, the latest sample waits for ``process``, and the
+        arrivals are counted.
         """
-        split = split_key(key)
-        if split is None or (expected_kind is not None and split[1] != expected_kind):
+        split = self._splits.get(key)
+        if split is None:
+            split = split_key(key) or ("", "")
+            if len(self._splits) < 100_000:
+                self._splits[key] = split
+        if not split[1] or (expected_kind is not None and split[1] != expected_kind):
             with self.lock:
                 self.ignored += 1
             return False
-        prefix, kind = split
         now = self.clock()
-        try:
-            value = self._decode(kind, payload, attachment)
-        except Exception as exc:  # noqa: BLE001 - a bad sample is counted, never raised on Zenoh's thread
-            with self.lock:
-                robot = self._robot(prefix, now)
-                robot.errors[kind] += 1
-                robot.last_error = f"{kind}: {type(exc).__name__}: {str(exc)[:160]}"
-                robot.version += 1
-            return True
         with self.lock:
             self.samples += 1
-            robot = self._robot(prefix, now)
-            robot.last_seen = now
-            robot.seen[kind] = now
-            getattr(self, "_on_" + kind.replace("/", "_"))(robot, value, now)
-            robot.version += 1
+            self._pending[split] = (payload, attachment, now)
+            self._arrivals[split] += 1
         return True
+
+    def process(self) -> None:
+        """Decode and take in the samples heard since the last call (the latest of each robot and kind).
+
+        The readers below call it first; the web server's push loop runs every
+        ``dashboard.PUSH_PERIOD`` s, so a stream is sampled at that rate (the
+        trajectory too), and its arrivals are all counted. Undecodable samples
+        are counted on the robot, never raised.
+        """
+        with self._process_lock:
+            with self.lock:
+                pending, self._pending = self._pending, {}
+                arrivals = dict(self._arrivals)
+            for (prefix, kind), (payload, attachment, at) in pending.items():
+                try:
+                    value = self._decode(kind, payload, attachment)
+                    error = None
+                except Exception as exc:  # noqa: BLE001 - a bad sample is counted, never raised
+                    value, error = None, f"{kind}: {type(exc).__name__}: {str(exc)[:160]}"
+                with self.lock:
+                    robot = self._robot(prefix, at)
+                    robot.last_seen = max(robot.last_seen, at)
+                    robot.seen[kind] = at
+                    if kind in robot.streams:
+                        robot.streams[kind].count = arrivals.get((prefix, kind), 0)
+                        robot.streams[kind].arrived = at
+                    if error is not None:
+                        robot.errors[kind] += 1
+                        robot.last_error = error
+                    else:
+                        getattr(self, "_on_" + kind.replace("/", "_"))(robot, value, at)
+                    robot.version += 1
 
     def _robot(self, prefix: str, now: float) -> Robot:
         robot = self.robots.get(prefix)
@@ -286,7 +318,7 @@ class Fleet:
             timing = None
             if attachment:
                 try:
-                    timing = json.loads(attachment.decode("utf-8"))
+                    timing = to_plain(json.loads(attachment.decode("utf-8")), nonfinite_as_none=True)
                 except (UnicodeDecodeError, json.JSONDecodeError):
                     timing = None
             return msg, timing
@@ -305,7 +337,7 @@ class Fleet:
                 robot.restarted_at = now
             if robot.status_at is not None:
                 robot.status_periods.append(now - robot.status_at)
-        robot.status = doc
+        robot.status = to_plain(doc, nonfinite_as_none=True)
         robot.status_at = now
         floor = (doc.get("health") or {}).get("floor") if isinstance(doc.get("health"), dict) else None
         if robot.floor_source != "floor stream" and isinstance(floor, (list, tuple)) and len(floor) >= 3:
@@ -396,11 +428,8 @@ class Fleet:
 
     @staticmethod
     def _stream(robot: Robot, kind: str, stamp: float | None, now: float) -> None:
-        s = robot.streams[kind]
-        s.count += 1
-        s.arrived = now
         if stamp is not None and math.isfinite(stamp):
-            s.stamp = stamp
+            robot.streams[kind].stamp = stamp
 
     def _on_calibration(self, robot: Robot, value: tuple[Any, Any], now: float) -> None:
         msg, timing = value
@@ -423,7 +452,7 @@ class Fleet:
         dt = v.translation - first["t"]
         dr = (R * first["R"].inv()).as_rotvec()
         robot.drift.append({"id": robot.drift_next, "at": now, "stamp": float(v.stamp),
-                            "d": [float(x) for x in (*dt, *dr)], "std": [float(s) for s in std]})
+                            "d": [float(x) for x in (*dt, *dr)], "std": [_round(s, 12) for s in std]})
         robot.drift_next += 1
 
     def _on_map(self, robot: Robot, grid: dict[str, Any], now: float) -> None:
@@ -431,7 +460,7 @@ class Fleet:
         robot.grid_version += 1
 
     def _on_capture(self, robot: Robot, doc: dict[str, Any], now: float) -> None:
-        robot.capture = doc
+        robot.capture = to_plain(doc, nonfinite_as_none=True)
         robot.capture_at = now
 
     # ------------------------------------------------------------------ output (the web server)
@@ -454,11 +483,13 @@ class Fleet:
 
     def versions(self) -> tuple[int, dict[str, int]]:
         """The fleet's version and each robot's (a client re-sends what changed)."""
+        self.process()
         with self.lock:
             return self.version, {p: r.version for p, r in self.robots.items()}
 
     def summaries(self) -> list[dict[str, Any]]:
         """One line per robot for the fleet overview, sorted by prefix."""
+        self.process()
         now = self.clock()
         with self.lock:
             return [self._summary(r, now) for _, r in sorted(self.robots.items())]
@@ -517,6 +548,7 @@ class Fleet:
                 only newer points are sent (all of them for another epoch, ``reset``).
             drift_after: id of the last drift point the client has (likewise).
         """
+        self.process()
         now = self.clock()
         with self.lock:
             robot = self.robots.get(prefix)
@@ -574,22 +606,23 @@ class Fleet:
             "restarts": robot.restarts,
             "restarted_age_s": None if robot.restarted_at is None else round(now - robot.restarted_at, 2),
             "keys": {k: round(now - t, 2) for k, t in sorted(robot.seen.items())},
-            "status": robot.status,
             "pose": self._pose_view(robot),
             "device": device,
             "floor": {"coef": robot.floor, "source": robot.floor_source,
                       "e1": b[0], "e2": b[1], "normal": b[2]},
-            "track": {"epoch": robot.track_epoch, "reset": reset, "source": robot.track_source, "points": points},
-            "drift": {"reset": drift_reset, "points": drift},
             "streams": streams,
             "calibration": cal,
             "grid": grid,
-            "capture": robot.capture,
             "capture_age_s": None if robot.capture_at is None else round(now - robot.capture_at, 2),
             "dashboard_errors": dict(robot.errors),
             "dashboard_last_error": robot.last_error,
         }
-        return to_plain(detail, nonfinite_as_none=True)
+        # The status, the capture and the points are plain already (made so as they came): not walked again.
+        return to_plain(detail, nonfinite_as_none=True) | {
+            "status": robot.status, "capture": robot.capture,
+            "track": {"epoch": robot.track_epoch, "reset": reset, "source": robot.track_source, "points": points},
+            "drift": {"reset": drift_reset, "points": drift},
+        }
 
     @staticmethod
     def _observability(robot: Robot, std: dict[str, float]) -> dict[str, dict[str, str]]:

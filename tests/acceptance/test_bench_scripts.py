@@ -47,3 +47,14 @@ def test_bench_smooth_figures_hold_together(tmp_path, capsys):
     ratio = float(re.search(r"throughput = (\d+\.\d+)", out).group(1))
     expected = rates["Eq. 5 alone (align_to_floor_batch)"] / rates["smoothing (estimator.solve.smooth)"]
     assert ratio == pytest.approx(expected, rel=0.02)
+
+
+@pytest.mark.slow
+def test_bench_daemon_compares_the_latency_with_a_dashboard_attached(tmp_path, capsys):
+    bench = load("bench_daemon")
+    argv = ["--duration", "30", "--poses", "30", "--rate", "30", "--dashboard", "--dashboard-rounds", "1"]
+    assert bench.main([*argv, "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"ratio with a dashboard / neither: p50 \d+\.\d+x, p99 \d+\.\d+x", out), out
+    pushed = int(re.search(r"the page got (\d+) messages", out).group(1))
+    assert pushed > 0, out  # the dashboard really served a page while the daemon was measured

@@ -202,7 +202,8 @@ def test_the_robot_is_drawn_where_the_daemon_says_it_is(stack):
         f"() => document.querySelectorAll(\"#inputs tr[data-key='device/pose'] td\")[2]?.textContent === '{published}'",
         timeout=5_000)  # the status' received count
     legend = s.page.locator("#map-legend").inner_text()
-    assert int(legend.split("trajectory (")[1].split(" points")[0]) > 50
+    # The trajectory: the footprint as taken in every 0.1 s (4 s of replay), kept where it moved.
+    assert int(legend.split("trajectory (")[1].split(" points")[0]) > 20
     assert s.page.locator("#calibration tr[data-param='tz']").count() == 1
 
 

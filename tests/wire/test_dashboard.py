@@ -115,11 +115,16 @@ def test_the_fleet_hears_each_robot_under_the_pattern_and_only_those():
         pubs = {}
 
         def put(key, payload, heard=True, **kw):
+            """Publish, and (when the dashboard hears it) take it in, as the push loop does every 0.1 s."""
             if key not in pubs:
                 pubs[key] = pz.declare_publisher(key)
                 if heard:
                     _wait(lambda: pubs[key].matching_status.matching)
+            before = fleet.samples
             pubs[key].put(payload, **kw)
+            if heard:
+                _wait(lambda: fleet.samples > before)
+                fleet.process()
 
         put("fleet/r1/floor", msgs.encode_plane(np.array([0.0, 1.0, 0.0, -0.2])))
         time.sleep(0.2)
@@ -198,6 +203,12 @@ def test_the_navigation_pose_takes_over_the_map_view():
         (1.0, 2.0, 0.5))
     assert d["pose"]["sigma_yaw"] == pytest.approx(0.02)
     assert d["track"]["source"] == "pose" and len(d["track"]["points"]) == 1
+    for k in range(5):  # arrivals are all counted; the latest is decoded
+        fleet.on_sample("r/device/pose", msgs.encode_pose_stamped(2.0 + k, "map", np.array([k, 0.0, 0.0]),
+                                                                 np.array([0, 0, 0, 1.0])))
+    d = fleet.detail("r")
+    assert d["streams"]["device/pose"]["heard"] == 5 and d["streams"]["device/pose"]["stamp"] == 6.0
+    assert d["device"]["position"] == [4.0, 0.0, 0.0]
     clock = [time.time() + 10.0]
     fleet.clock = lambda: clock[0]
     assert fleet.summaries()[0]["state"] == "offline"  # nothing heard for 10 s
