@@ -27,15 +27,21 @@ one run:
 Both peers and the daemon share this process (and its GIL): the bare hop
 pays the same, so the ratio is what the daemon adds.
 
+With ``--ros-profile bridge|rmw_zenoh`` the daemon and the peers use that
+profile's keys (under rmw_zenoh: graph tokens, and the 33-byte attachment on
+every footprint): what the profile costs on the per-pose path.
+
 ``--dashboard``: (a) again, in the same run, with a ``slamcal dashboard``
 process attached to the daemon (connected to its endpoint, subscribed to what
 it publishes, one page viewing the robot over a WebSocket, from a process of
 its own), with a bare subscriber process on the same keys instead (the
 control: what any one more subscriber costs) and with neither, in turn
-(``--dashboard-rounds`` of each); the daemon's latency with / without.
+(``--dashboard-rounds`` of each); the daemon's latency with / without. (The
+dashboard hears the slamcal profile's keys: ``--ros-profile slamcal`` only.)
 
 Usage: python scripts/bench_daemon.py [--duration 3600] [--via daemon|estimator] [--rate 20]
-       [--poses 600] [--pace 30] [--seed 0] [--out DIR] [--dashboard [--dashboard-rounds 3]]
+       [--poses 600] [--pace 30] [--seed 0] [--out DIR] [--ros-profile slamcal|bridge|rmw_zenoh]
+       [--dashboard [--dashboard-rounds 3]]
 """
 
 from __future__ import annotations
@@ -62,18 +68,19 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from estimator.wire import daemon as dm
+from estimator.config import Config
+from estimator.core import poses
+from estimator.core.calibration import Calibration
 from estimator.core.interface import DevicePose, FootprintEstimate
 from estimator.io import messages as msgs
-from estimator.core import poses
-from estimator.wire import zenoh_io as zio
-from estimator.wire import replay as zt
-from estimator.core.calibration import Calibration
 from estimator.io.calibfile import read_calibration
-from estimator.config import Config
-from estimator.solve.online import OnlineEstimator, run_online
 from estimator.io.session import read_session
 from estimator.sim.simulate import SimOptions, simulate
+from estimator.solve.online import OnlineEstimator, run_online
+from estimator.wire import daemon as dm
+from estimator.wire import replay as zt
+from estimator.wire import ros
+from estimator.wire import zenoh_io as zio
 
 WINDOW = 600.0  # s of session time compared at each end of (b)
 WARMUP = 20  # round trips of (a) not counted (routes and caches settle)
@@ -101,12 +108,16 @@ def session_folder(out: Path, seed: int, duration: float) -> tuple[Path, bool]:
     return folder, reused
 
 
+PROFILE = "slamcal"  # --ros-profile
+
+
 def loopback(config: Config, status_period: float = 0.5) -> Config:
-    """The session's config on loopback only (no multicast), with a quicker status."""
+    """The session's config on loopback only (no multicast), with a quicker status, on the ``--ros-profile``."""
     return dataclasses.replace(
         config,
         zenoh=dataclasses.replace(config.zenoh, multicast_scouting=False, connect=(), listen=()),
         daemon=dataclasses.replace(config.daemon, status_period=status_period),
+        ros=dataclasses.replace(config.ros, profile=PROFILE),
     )
 
 
@@ -242,10 +253,11 @@ def measure_latency(folder: Path, poses_n: int, pace: float,
             pongs: queue.SimpleQueue[float] = queue.SimpleQueue()
             footprints: queue.SimpleQueue[float] = queue.SimpleQueue()
             entities.append(client.declare_subscriber("bench/echo/pong", lambda s: pongs.put(time.perf_counter())))
-            entities.append(client.declare_subscriber(run.keys.footprint_pose,
+            names = ros.Profile(run.keys, config.ros)
+            entities.append(client.declare_subscriber(names.key(zio.FOOTPRINT_POSE),
                                                       lambda s: footprints.put(time.perf_counter())))
             ping = client.declare_publisher("bench/echo/ping", encoding=zio.cdr_encoding(msgs.POSE_STAMPED))
-            pubs = {k: client.declare_publisher(run.keys.key(k), encoding=zio.cdr_encoding(zio.KEY_TYPES[k]))
+            pubs = {k: client.declare_publisher(names.key(k), encoding=zio.cdr_encoding(zio.KEY_TYPES[k]))
                     for k in zio.INPUT_KEYS}
             entities += [ping, *pubs.values()]
             _wait_matching([ping, *pubs.values()])
@@ -483,10 +495,11 @@ def run_hour(folder: Path, via: str, rate: float, window: float) -> dict[str, An
         with DaemonRun(config, est) as run:
             zs = zio.open_session(config.zenoh, connect=[run.endpoint])
             got = [0]
-            sub = zs.declare_subscriber(run.keys.footprint_pose, lambda s: got.__setitem__(0, got[0] + 1))
+            names = ros.Profile(run.keys, config.ros)
+            sub = zs.declare_subscriber(names.key(zio.FOOTPRINT_POSE), lambda s: got.__setitem__(0, got[0] + 1))
             try:
-                result = zt.replay(folder / "session", run.keys, rate, zs, wait_subscribers=10.0)
-                published = result.counts.get(zio.DEVICE_POSE, 0)
+                result = zt.replay(folder / "session", run.keys, rate, zs, wait_subscribers=10.0, ros=config.ros)
+                published = result.counts.get(names.name(zio.DEVICE_POSE) if names.ros_profile else zio.DEVICE_POSE, 0)
                 seen, quiet = -1, time.monotonic()
                 while got[0] < published and time.monotonic() - quiet < 5.0:
                     if got[0] != seen:
@@ -536,10 +549,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--via", choices=("daemon", "estimator"), default="daemon",
                         help="(b): replay into the daemon over Zenoh, or run_online straight into the estimator")
     parser.add_argument("--rate", type=float, default=20.0, help="(b) --via daemon: replay speed [x real time]")
-    parser.add_argument("--poses", type=int, default=600, help="(a): round trips measured (after %d warm-up)" % WARMUP)
+    parser.add_argument("--poses", type=int, default=600, help=f"(a): round trips measured (after {WARMUP} warm-up)")
     parser.add_argument("--pace", type=float, default=30.0, help="(a): device poses per second (0: back to back)")
     parser.add_argument("--seed", type=int, default=0, help="simulator seed")
     parser.add_argument("--out", type=Path, default=None, help="folder for the sessions (default: a temp folder)")
+    parser.add_argument("--ros-profile", choices=ros.PROFILES, default="slamcal",
+                        help="the keys the daemon and the peers use (default slamcal)")
     parser.add_argument("--dashboard", action="store_true",
                         help="(a) also with a slamcal dashboard attached, alternately with and without")
     parser.add_argument("--dashboard-rounds", type=int, default=3, metavar="N",
@@ -552,6 +567,10 @@ def main(argv: list[str] | None = None) -> int:
         return page_client(*args.page_client)
     if args.bare_subscriber:
         return bare_subscriber(*args.bare_subscriber)
+    if args.dashboard and args.ros_profile != "slamcal":
+        parser.error("--dashboard: the dashboard hears the slamcal profile's keys; use --ros-profile slamcal")
+    global PROFILE
+    PROFILE = args.ros_profile
     out = args.out or Path(tempfile.mkdtemp(prefix="slamcal-bench-daemon-"))
     rss_process = rss_mb()
 
@@ -562,6 +581,7 @@ def main(argv: list[str] | None = None) -> int:
     b50, b99, bmax = _percentiles(lat["bare_ms"])
     d50, d99, dmax = _percentiles(lat["daemon_ms"])
     ind = lat["in_daemon"]
+    print(f"profile {PROFILE}")
     print(f"(a) latency, {lat['n']} round trips at {args.pace:g} Hz (joint states and odometry streaming, "
           f"online estimator, {lat['keyframes']} keyframes solved meanwhile), payloads {lat['payloads'][0]} B out, "
           f"{lat['payloads'][1]} B back:")

@@ -285,7 +285,9 @@ def align(streams: SessionStreams, config: Config, time_offset: float | None = N
     segment = _segments(keep, breaks, idx)
     map_segment = _map_segments(device.verdicts, idx)
     frames = collections.Counter(device.values[i].frame_id for i in idx if device.values[i].frame_id)
+    exact = [device.values[i].stamp_ns for i in idx]
     samples = Samples(
+        stamps_ns=None if any(s is None for s in exact) else np.array(exact, dtype=np.int64),
         stamps=at,
         map_T_device=map_T_device,
         odom_T_mount=odom_T_mount,
@@ -357,7 +359,8 @@ def _read_raw(path: Path, wanted: dict[str, str], report: InputReport) -> tuple[
     except SessionError:
         raise
     except Exception as exc:  # any failure of a foreign file format is the file's
-        raise SessionError(f"{path}: not a readable bag ({type(exc).__name__}: {' '.join(str(exc).split())[:160]})") from None
+        detail = " ".join(str(exc).split())[:160]
+        raise SessionError(f"{path}: not a readable bag ({type(exc).__name__}: {detail})") from None
     if is2:
         def deserialize(data: bytes, typename: str) -> object:
             return typestore.deserialize_cdr(data, typename)

@@ -50,8 +50,8 @@ import numpy as np
 from estimator.errors import ConfigError, SlamcalError
 
 if TYPE_CHECKING:
-    from estimator.core.calibration import Calibration
     from estimator.config import Config
+    from estimator.core.calibration import Calibration
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +64,7 @@ QUICK_RATE = 6.0
 PREFIX = "slamcal/demo"
 ANSWER_TIMEOUT = 10.0  # s after the replay for the last footprints
 CALIBRATIONS = ("bidir", "supplied")
-# The acceptance goals, shown beside the figures (max horizontal error [cm]).
+# The goals shown beside the figures (max horizontal error [cm]): the paper's bounds, and smoothing's own.
 GOALS = {("supplied", "uncorrected"): "> 30", ("supplied", "daemon"): "< 10", ("supplied", "smoothing"): "< 5"}
 
 
@@ -116,15 +116,15 @@ def _daemon_footprints(folder: Path, config: Config, calibration: Calibration, r
     """Run the daemon (online estimator) on loopback, replay the session into it, collect its footprints.
 
     Returns:
-        (stamps (M,), map_T_footprint (M, 4, 4), device poses replayed, the daemon's report as a dict).
+        (stamps (M,) exact [ns], map_T_footprint (M, 4, 4), device poses replayed, the daemon's report as a dict).
     """
-    from estimator.wire import daemon as dm
-    from estimator.io import messages as msgs
-    from estimator.core import poses
-    from estimator.wire import zenoh_io as zio
-    from estimator.wire import replay as zt
     from estimator.config import ZenohConfig
+    from estimator.core import poses
+    from estimator.io import messages as msgs
     from estimator.solve.online import OnlineEstimator
+    from estimator.wire import daemon as dm
+    from estimator.wire import replay as zt
+    from estimator.wire import zenoh_io as zio
 
     zenoh_conf = ZenohConfig(mode="peer", multicast_scouting=False)
     config = dataclasses.replace(config, zenoh=zenoh_conf)
@@ -158,7 +158,7 @@ def _daemon_footprints(folder: Path, config: Config, calibration: Calibration, r
             raise box["error"]
         log.info("demo: could not listen on %s (%s): trying another port", endpoint, box["error"])
     lock = threading.Lock()
-    got: dict[float, np.ndarray] = {}
+    got: dict[int, np.ndarray] = {}  # exact stamp [ns] -> translation and quaternion
     last_arrival = [time.monotonic()]
 
     def on_footprint(sample: Any) -> None:
@@ -167,7 +167,7 @@ def _daemon_footprints(folder: Path, config: Config, calibration: Calibration, r
         except Exception:  # noqa: BLE001 - a bad message is not ours to crash on
             return
         with lock:
-            got[value.stamp] = np.r_[value.translation, value.quat_xyzw]
+            got[value.stamp_ns] = np.r_[value.translation, value.quat_xyzw]
             last_arrival[0] = time.monotonic()
 
     client = None
@@ -195,8 +195,8 @@ def _daemon_footprints(folder: Path, config: Config, calibration: Calibration, r
     report = box.get("report")
     if not got:
         raise DemoError(f"the daemon published no footprint on {keys.footprint_pose} for {sent} device poses")
-    stamps = np.array(sorted(got))
-    tq = np.array([got[s] for s in stamps])
+    stamps = np.array(sorted(got), dtype=np.int64)
+    tq = np.array([got[s] for s in stamps.tolist()])
     info = {"rejected": getattr(report, "rejected", {}), "outputs": getattr(report, "outputs", {})}
     return stamps, poses.from_tq(tq[:, :3], tq[:, 3:]).reshape(-1, 4, 4), sent, info
 
@@ -219,7 +219,8 @@ def run_demo(
     Args:
         out: the folder to write into (``out/bidir``, ``out/swing``).
         seed: the simulator's seed (both sessions: the same true X).
-        bidir_duration, swing_duration: session lengths [s] (None: the scenarios' own, 42 s and 40 s).
+        bidir_duration: the bidir session's length [s] (None: the scenario's own, 42 s).
+        swing_duration: the swing session's length [s] (None: the scenario's own, 40 s).
         rate: replay speed of the swing session into the daemon (1 = real time).
         calibrations: which swing runs: ``bidir`` (the demo's own calibration), ``supplied`` (1 deg, 5 mm off).
         port: the daemon's TCP port on 127.0.0.1 (0: a free one).
@@ -230,15 +231,15 @@ def run_demo(
     Raises:
         DemoError: a step failed; ConfigError: bad options.
     """
-    from estimator.sim import evaluate as ev
-    from estimator.solve import smooth as sm
-    from estimator.solve.calibrate import calibrate
-    from estimator.io.calibfile import read_calibration, write_calibration
     from estimator.config import Config
     from estimator.core.kinematics import RobotModel
+    from estimator.io.calibfile import read_calibration, write_calibration
     from estimator.io.session import read_session
-    from estimator.sim.simulate import SimOptions, load_truth, simulate
     from estimator.io.trajectories import write_tum
+    from estimator.sim import evaluate as ev
+    from estimator.sim.simulate import SimOptions, load_truth, simulate
+    from estimator.solve import smooth as sm
+    from estimator.solve.calibrate import calibrate
 
     for c in calibrations:
         if c not in CALIBRATIONS:
@@ -294,7 +295,7 @@ def run_demo(
         stamps, T, sent, info = _daemon_footprints(swing_dir, config_s, cal, rate, port, prefix)
         run.daemon_seconds = time.perf_counter() - t_daemon
         run.daemon_rejected = info["rejected"]
-        daemon_file = write_tum(swing_dir / f"daemon{suffix}.tum", stamps, T,
+        daemon_file = write_tum(swing_dir / f"daemon{suffix}.tum", stamps, T, stamps_ns=True,
                                 header=f"slamcal demo: footprints the daemon published on {prefix}/footprint/pose "
                                        f"({cal_file.name})")
         progress(f"  {len(stamps)} footprints for {sent} device poses in {run.daemon_seconds:.1f} s -> {daemon_file}")
@@ -352,8 +353,8 @@ def format_table(result: DemoResult) -> str:
                          f"{goal:>6}")
             cal = ""
     if any(GOALS.get((r.calibration, "daemon")) for r in result.runs):
-        lines.append("  goal: the max the issues ask on the supplied calibration (daemon, uncorrected: issue 4; "
-                     "smoothing: issue 5)")
+        lines.append("  goal: the max footprint error slamcal holds itself to with a calibration 1 deg / 5 mm off "
+                     "(the paper: < 10 cm corrected where the uncorrected one exceeds 60 cm)")
     if result.timings:
         lines += ["", "time: " + ", ".join(f"{k} {v:.1f} s" for k, v in result.timings.items())
                   + f" (the daemon: {len(result.runs)} replays of {result.swing_duration:.0f} s at {result.rate:g}x)"]

@@ -343,7 +343,7 @@ class OnlineEstimator(PassThroughEstimator):
         T, cov = g.footprint_one(map_T_device, F, est.X_inv, est.mount_cov, self.noise,
                                  terms if self.adjust else None, rate)
         changed = self._calibration_changed(est)
-        return FootprintEstimate(stamp, self._frame, T, cov, changed)
+        return FootprintEstimate(stamp, self._frame, T, cov, changed, stamp_ns=pose.stamp_ns)
 
     def footprint(
         self, map_T_device: np.ndarray, footprint_T_mount: np.ndarray, floor: np.ndarray | None,
@@ -370,7 +370,8 @@ class OnlineEstimator(PassThroughEstimator):
             return False  # checked already: a change was reported then, or there was none
         self._checked_est = est
         d = poses.inverse(self._published_X) @ est.X
-        if float(poses.angle_between(np.eye(4), d)) > CHANGED_ROTATION or np.linalg.norm(d[:3, 3]) > CHANGED_TRANSLATION:
+        if (float(poses.angle_between(np.eye(4), d)) > CHANGED_ROTATION
+                or np.linalg.norm(d[:3, 3]) > CHANGED_TRANSLATION):
             self._published_X = est.X
             return True
         return False

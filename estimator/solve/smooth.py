@@ -39,17 +39,17 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from estimator.solve import graph as g
-from estimator.core import poses
-from estimator.io.bags import SessionWriter
-from estimator.core.calibration import Calibration, covariance_in_mount_axes
-from estimator.io.calibfile import read_calibration
 from estimator.config import Config
-from estimator.errors import ConfigError, SessionError
+from estimator.core import poses
+from estimator.core.calibration import Calibration, covariance_in_mount_axes
 from estimator.core.kinematics import RobotModel
-from estimator.progress import ProgressBar, ProgressFn
 from estimator.core.samples import Samples
+from estimator.errors import ConfigError, SessionError
+from estimator.io.bags import SessionWriter
+from estimator.io.calibfile import read_calibration
 from estimator.io.trajectories import write_tum
+from estimator.progress import ProgressBar, ProgressFn
+from estimator.solve import graph as g
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +77,7 @@ class SmoothResult:
         map_frame, mount_frame: frame names for writers.
         calibration: X at the last keyframe as a Calibration (observability from the prior).
         info: solver figures (keyframes, factors, iterations, errors, timings).
+        stamps_ns: (N,) the device stamps exactly [ns] (None: not known).
     """
 
     stamps: np.ndarray
@@ -91,6 +92,7 @@ class SmoothResult:
     mount_frame: str
     calibration: Calibration
     info: dict[str, Any] = field(default_factory=dict)
+    stamps_ns: np.ndarray | None = None
 
 
 def smooth_floor(stamps: np.ndarray, floor: np.ndarray | None, window: float = FLOOR_WINDOW) -> np.ndarray | None:
@@ -158,7 +160,8 @@ def solve_keyframes(
     kept = 0
     for k, kf in enumerate(keyframes):
         if not kf.finite():
-            raise SessionError(f"keyframe at {kf.stamp:.3f} s holds NaN or inf (the session reader should have dropped it)")
+            raise SessionError(f"keyframe at {kf.stamp:.3f} s holds NaN or inf "
+                               "(the session reader should have dropped it)")
         key = g.x_key(k)
         part = g.keyframe_factors(None if prev is None else g.x_key(k - 1), key, prev, kf, X0, noise)
         graph.push_back(part)
@@ -213,8 +216,9 @@ def gauss_newton(
     """
     error = graph.error(values)
     error0 = error
-    it = 0
-    for it in range(1, max_iterations + 1):
+    iterations = 0
+    for _ in range(max_iterations):
+        iterations += 1
         delta = graph.linearize(values).optimize()
         scale = 1.0
         for _ in range(8):
@@ -230,7 +234,7 @@ def gauss_newton(
         values, error = trial, new_error
         if improvement <= relative_tol * max(error, 1e-12):
             break
-    return values, it, float(error0), float(error)
+    return values, iterations, float(error0), float(error)
 
 
 def _scaled(delta: gtsam.VectorValues, scale: float) -> gtsam.VectorValues:
@@ -327,7 +331,8 @@ def smooth(
     log.info("smooth: %d poses, %.1f s of session in %.2f s (%.0fx real time)", N, samples.duration,
              info["total_s"], samples.duration / max(info["total_s"], 1e-9))
     return SmoothResult(samples.stamps.copy(), out, covs, X_all, key_stamps, key_X, key_cov, adjust,
-                        samples.map_frame, final.mount_frame, final, info)
+                        samples.map_frame, final.mount_frame, final, info,
+                        None if samples.stamps_ns is None else samples.stamps_ns.copy())
 
 
 def read_timed_session(path: str | Path, config: Config, robot: RobotModel,
@@ -367,7 +372,8 @@ def write_bag(result: SmoothResult, path: str | Path) -> Path:
                                         kt[k], kq[k], cov)
         for i in range(len(result.stamps)):
             writer.pose_with_covariance(FOOTPRINT_TOPIC, float(result.stamps[i]), result.map_frame, t[i], q[i],
-                                        result.covariance_ros[i])
+                                        result.covariance_ros[i],
+                                        None if result.stamps_ns is None else int(result.stamps_ns[i]))
     return Path(path)
 
 
@@ -375,6 +381,8 @@ def write_tum_trajectory(result: SmoothResult, path: str | Path) -> Path:
     """``traj.tum``: ``stamp tx ty tz qx qy qz qw`` per device pose, sorted (atomic write)."""
     what = "corrected (smoothed X, floor alignment)" if result.adjusted else "uncorrected (calibration X)"
     header = f"slamcal smooth: map_T_footprint in {result.map_frame}, {what}\nstamp tx ty tz qx qy qz qw"
+    if result.stamps_ns is not None:  # exact: nine decimals
+        return write_tum(path, result.stamps_ns, result.map_T_footprint, header=header, stamps_ns=True)
     return write_tum(path, result.stamps, result.map_T_footprint, header=header)
 
 

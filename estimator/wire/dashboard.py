@@ -57,7 +57,6 @@ import zenoh
 import zenoh.ext
 from aiohttp import WSMsgType, web
 
-from estimator.config import Config
 from estimator.core.plain import to_plain
 from estimator.errors import ConfigError
 from estimator.wire import zenoh_io as zio
@@ -199,31 +198,6 @@ class Listener:
         """Undeclare every subscriber."""
         zio.close_quietly(*self.subscribers)
         self.subscribers = []
-
-
-def open_zenoh(config: Config, connect: list[str], listen: list[str], zenoh_config: Path | None) -> zenoh.Session:
-    """The dashboard's Zenoh session: the config's ``zenoh`` section, or a JSON5 file, with the endpoints on top.
-
-    Raises:
-        ConfigError: the file cannot be read or is refused, an endpoint is malformed, the session cannot open.
-    """
-    if zenoh_config is None:
-        return zio.open_session(config.zenoh, connect, listen)
-    try:
-        conf = zenoh.Config.from_file(str(zenoh_config))
-    except (zenoh.ZError, OSError) as exc:
-        raise ConfigError(f"--zenoh-config {zenoh_config}: {' '.join(str(exc).split())[:200]}") from None
-    try:
-        if connect:
-            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-        if listen:
-            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-        if not config.zenoh.multicast_scouting:
-            conf.insert_json5("scouting/multicast/enabled", "false")
-        return zenoh.open(conf)
-    except zenoh.ZError as exc:
-        raise ConfigError(f"--zenoh-config {zenoh_config}: cannot open a Zenoh session: "
-                          f"{' '.join(str(exc).split())[:200]}") from None
 
 
 # ---------------------------------------------------------------------- HTTP side
@@ -444,8 +418,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-multicast", action="store_true",
                         help="no multicast scouting (only the explicit endpoints)")
     parser.add_argument("--zenoh-config", type=Path, metavar="FILE",
-                        help="a Zenoh JSON5 configuration file (TLS, authentication, router); --connect / --listen "
-                             "apply on top")
+                        help="a Zenoh JSON5 config file (TLS, authentication, router), loaded first; the zenoh "
+                             "section and --connect / --listen go on top (default: zenoh.config_file)")
     parser.add_argument("--http", default="127.0.0.1:8080", metavar="ADDR:PORT",
                         help="where to serve the page (default 127.0.0.1:8080: this machine only; another address "
                              "needs --token)")
@@ -463,7 +437,7 @@ def main(args: argparse.Namespace) -> int:
     options = DashboardOptions(host=host, port=port, token=token, pattern=pattern)
     stop = threading.Event()
     install_stop_handlers(stop)
-    zsession = open_zenoh(config, args.connect, args.listen, args.zenoh_config)
+    zsession = zio.open_session(config.zenoh, args.connect, args.listen)
     fleet = Fleet()
     listener = None
     try:
@@ -482,4 +456,4 @@ def main(args: argparse.Namespace) -> int:
 
 
 __all__ = ["DashboardOptions", "Listener", "add_arguments", "check_pattern", "is_loopback", "main", "make_app",
-           "open_zenoh", "parse_http", "serve"]
+           "parse_http", "serve"]

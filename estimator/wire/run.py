@@ -18,9 +18,9 @@ from estimator.core.interface import Estimator
 from estimator.errors import ConfigError
 from estimator.io.calibfile import read_calibration
 from estimator.solve.passthrough import PassThroughEstimator
-from estimator.wire.daemon import run_daemon
 from estimator.wire.common import add_common_arguments, config_from_args, install_stop_handlers, keys_from_args
-
+from estimator.wire.daemon import run_daemon
+from estimator.wire.ros import Profile
 
 ESTIMATORS = ("pass-through", "online")
 
@@ -30,7 +30,8 @@ def make_estimator(kind: str, config: Config, calibration: Calibration | None) -
     if kind == "pass-through":
         return PassThroughEstimator(config, calibration)
     if kind == "online":
-        from estimator.solve.online import OnlineEstimator  # the solver stack loads only when asked for (lazy, same layer)
+        # The solver stack loads only when asked for (lazy, same layer).
+        from estimator.solve.online import OnlineEstimator
 
         return OnlineEstimator(config, calibration)
     raise ConfigError(f"--estimator: unknown estimator '{kind}' (known: {', '.join(ESTIMATORS)})")
@@ -39,8 +40,10 @@ def make_estimator(kind: str, config: Config, calibration: Calibration | None) -
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``slamcal run``."""
     add_common_arguments(parser)
-    parser.add_argument("--calibration", type=Path, help="calib.yaml (default: the state file's X, else extrinsic_guess)")
-    parser.add_argument("--state-file", type=Path, help="state file (default: daemon.state_file, else <prefix>.state.yaml)")
+    parser.add_argument("--calibration", type=Path,
+                        help="calib.yaml (default: the state file's X, else extrinsic_guess)")
+    parser.add_argument("--state-file", type=Path,
+                        help="state file (default: daemon.state_file, else <prefix>.state.yaml)")
     parser.add_argument("--estimator", choices=ESTIMATORS, default="online",
                         help="pass-through: the uncorrected footprint with a fixed X; online: iSAM2 with drift "
                              "(default online)")
@@ -65,11 +68,12 @@ def main(args: argparse.Namespace) -> int:
     estimator = make_estimator(args.estimator, config, calibration)
     report = run_daemon(config, estimator, prefix=keys.prefix, connect=args.connect, listen=args.listen,
                         state_file=args.state_file, stop_event=stop)
+    names = Profile(keys, config.ros)
     for kind, counts in sorted(report.inputs.items()):
-        print(f"{keys.key(kind)}: {counts.get('received', 0)} received, {counts.get('accepted', 0)} accepted, "
+        print(f"{names.name(kind)}: {counts.get('received', 0)} received, {counts.get('accepted', 0)} accepted, "
               f"{counts.get('rejected', 0)} rejected")
     for kind, n in sorted(report.outputs.items()):
-        print(f"{keys.key(kind)}: {n} published")
+        print(f"{names.name(kind)}: {n} published")
     if report.state_file is not None:
         print(f"state: {report.state_file} ({report.state_saves} saves)")
     return 0

@@ -1,4 +1,4 @@
-"""Issue 6, point 3: 10,000 random and mutated payloads on each input key; the daemon stays up and answers.
+"""10,000 random and mutated payloads on each input key; the daemon stays up and answers.
 
 Seeded mutations of valid CDR messages (``tests.support.fuzz.mutate``: truncations, bit
 flips, lengths set to edge values and huge sequence lengths, NaN / inf / huge
@@ -21,11 +21,11 @@ import time
 import numpy as np
 import pytest
 
-from estimator.wire.run import make_estimator
 from estimator.core import poses
+from estimator.core.kinematics import RobotModel
 from estimator.wire import zenoh_io as zio
 from estimator.wire.inputs import MAX_PAYLOAD
-from estimator.core.kinematics import RobotModel
+from estimator.wire.run import make_estimator
 from tests.support.daemon import Client, running_daemon
 from tests.support.fuzz import mutate, valid_payloads
 
@@ -118,11 +118,11 @@ def test_fuzzed_messages_in_a_session_file_are_counted_not_fatal(simulated, tmp_
     from rosbags.highlevel import AnyReader
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from estimator.io import messages as msgs
-    from estimator.solve.calibrate import calibrate
     from estimator.config import Config
     from estimator.errors import SlamcalError
+    from estimator.io import messages as msgs
     from estimator.io.session import read_session
+    from estimator.solve.calibrate import calibrate
 
     folder = simulated("pepper", "bidir", 0)
     config = Config.from_yaml(folder / "config.yaml")
@@ -132,7 +132,7 @@ def test_fuzzed_messages_in_a_session_file_are_counted_not_fatal(simulated, tmp_
     t0, t1 = items[0][2], items[-1][2]
     joints = list(RobotModel(config.robot).joint_names)
     per_topic = 2500
-    for topic, key in (("/device/pose", zio.DEVICE_POSE), ("/joint_states", zio.JOINT_STATES), ("/floor", zio.FLOOR)):
+    for topic, _ in (("/device/pose", zio.DEVICE_POSE), ("/joint_states", zio.JOINT_STATES), ("/floor", zio.FLOOR)):
         seeds = [raw for tp, _, _, raw in items if tp == topic][:64]
         others = valid_payloads(zio.ODOM, rng, joints, 2)
         msgtype = next(ty for tp, ty, _, _ in items if tp == topic)

@@ -12,35 +12,24 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimator.solve import graph as g
-from estimator.sim.metrics import horizontal_errors
-from estimator.io import messages as msgs
-from estimator.solve import smooth as sm
-from estimator.core.kinematics import RobotModel
 from estimator.core.calibration import Calibration
-from estimator.io.calibfile import read_calibration
-from estimator.errors import ConfigError, SessionError, SlamcalError
-from estimator.solve.online import run_online
+from estimator.core.kinematics import RobotModel
 from estimator.core.samples import Samples
+from estimator.errors import ConfigError, SessionError, SlamcalError
+from estimator.io import messages as msgs
+from estimator.io.calibfile import read_calibration
+from estimator.sim.metrics import horizontal_errors
 from estimator.sim.simulate import load_truth
-
-from tests.support.loaded import DRIFT_DURATION, Loaded, load  # noqa: E402 - shared with the other test module
+from estimator.solve import graph as g
+from estimator.solve import smooth as sm
+from estimator.solve.online import run_online
+from tests.support.loaded import DRIFT_DURATION, Loaded
 
 
 def uncorrected(s: Loaded, calibration: Calibration) -> np.ndarray:
     X = np.asarray(calibration.mount_T_device.matrix())
     pred, _ = g.predict_footprints(s.samples.map_T_device, X, s.samples.footprint_T_mount)
     return pred
-
-
-@pytest.fixture(scope="module")
-def swing(simulated) -> Loaded:
-    return load(simulated("pepper", "swing", 0))
-
-
-@pytest.fixture(scope="module")
-def drift(simulated) -> Loaded:
-    return load(simulated("pepper", "drift", 0, duration=DRIFT_DURATION))
 
 
 def rms(e: np.ndarray) -> float:
@@ -98,7 +87,10 @@ def _args(session: Path, config: Path, out: Path, calibration: Path | None = Non
 
 
 def read_tum_like_evo(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """evo's file_interface.read_tum_trajectory_file: space-separated rows, '#' comments, 8 columns."""
+    """Read a TUM file as evo's file_interface.read_tum_trajectory_file does.
+
+    Space-separated rows, '#' comments, 8 columns.
+    """
     with open(path) as f:
         reader = csv.reader((line for line in f if not line.startswith("#")), delimiter=" ")
         rows = [row for row in reader if row]
@@ -167,6 +159,19 @@ def test_cli_no_adjust_and_bad_input(swing, tmp_path):
         sm.smooth(Samples(s.stamps, s.map_T_device, s.odom_T_mount), swing.config, None)
 
 
+def test_cli_writes_the_device_stamps_to_the_nanosecond(simulated, tmp_path, bag_messages):
+    # Epoch-sized stamps (1.7e9 s): float seconds are about 240 ns coarse there, the files must not be.
+    folder = simulated("pepper", "bidir", 1, duration=12.0, start=1.7e9)
+    out, bag = tmp_path / "traj.tum", tmp_path / "smoothed"
+    assert sm.main(_args(folder / "session", folder / "config.yaml", out, None, no_adjust=True, bag=bag)) == 0
+    device = [m.header.stamp for _, m in bag_messages(folder)["/device/pose"]]
+    lines = [line.split()[0] for line in out.read_text().splitlines() if not line.startswith("#")]
+    assert lines == [f"{t.sec}.{t.nanosec:09d}" for t in device]
+    assert any(round((t.sec + t.nanosec * 1e-9) * 1e9) != t.sec * 10**9 + t.nanosec for t in device)
+    written = [m.header.stamp for _, m in bag_messages(bag)[sm.FOOTPRINT_TOPIC]]
+    assert [(t.sec, t.nanosec) for t in written] == [(t.sec, t.nanosec) for t in device]
+
+
 # ------------------------------------------------------------------ pieces
 
 
@@ -210,7 +215,7 @@ def test_gauss_newton_matches_levenberg_marquardt(swing):
 
 
 def test_swing_smoothing_with_the_estimated_joint_latency(swing):
-    """Issue 7: with the latency found on the session itself, smoothing's max error < 2 cm."""
+    """With the latency found on the session itself, smoothing's max error < 2 cm."""
     calibration = read_calibration(swing.folder / "calibration_supplied.yaml")
     timed, timing = sm.read_timed_session(swing.folder / "session", swing.config, RobotModel(swing.config.robot),
                                           calibration)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -16,26 +15,26 @@ import numpy as np
 import pytest
 import yaml
 
-from estimator.wire import daemon as dm
-from estimator.solve.passthrough import PassThroughEstimator
-from estimator.core.poses import matrix_from_tq, tq_from_matrix
-from estimator.wire.run import ESTIMATORS, make_estimator
-from estimator.io import messages as msgs
+from estimator.config import Config
 from estimator.core import poses
-from estimator.wire import zenoh_io as zio
+from estimator.core.calibration import Calibration
+from estimator.core.kinematics import RobotModel
+from estimator.core.poses import matrix_from_tq, tq_from_matrix
+from estimator.errors import ConfigError
+from estimator.io import messages as msgs
+from estimator.io.bags import SessionWriter
+from estimator.io.calibfile import read_calibration, write_calibration
+from estimator.sim.simulate import load_truth
+from estimator.solve.passthrough import PassThroughEstimator
+from estimator.wire import daemon as dm
 from estimator.wire import echo as zecho
 from estimator.wire import replay as zt
-from estimator.io.bags import SessionWriter
-from estimator.core.calibration import Calibration
-from estimator.io.calibfile import read_calibration, write_calibration
-from estimator.config import Config
-from estimator.errors import ConfigError
-from estimator.core.kinematics import RobotModel
-from estimator.sim.simulate import load_truth
+from estimator.wire import zenoh_io as zio
+from estimator.wire.run import ESTIMATORS, make_estimator
 from estimator.wire.zenoh_io import free_port
 from tests.support.daemon import NO_SCOUTING, RawClient, running_daemon
 from tests.support.paths import ROOT
-from tests.support.processes import subprocess_env
+from tests.support.processes import subprocess_env, wait_listening
 
 GUESS_T = [0.09, 0.0, 0.10]
 GUESS_Q = [0.5, -0.5, -0.5, 0.5]
@@ -70,12 +69,13 @@ def device_poses(n: int, t0: float = 50.0, dt: float = 1 / 30) -> list[tuple[flo
     out = []
     for i in range(n):
         yaw = 0.01 * i
-        out.append((t0 + i * dt, np.array([0.02 * i, 0.01 * i, 1.2]), np.array([0, 0, np.sin(yaw / 2), np.cos(yaw / 2)])))
+        quat_xyzw = np.array([0, 0, np.sin(yaw / 2), np.cos(yaw / 2)])
+        out.append((t0 + i * dt, np.array([0.02 * i, 0.01 * i, 1.2]), quat_xyzw))
     return out
 
 
 def write_session(path: Path, n: int = 30) -> list[tuple[float, np.ndarray, np.ndarray]]:
-    """n device poses at 30 Hz with constant joints at 60 Hz (joints first at each instant)."""
+    """Write ``n`` device poses at 30 Hz with constant joints at 60 Hz (joints first at each instant)."""
     items = device_poses(n)
     with SessionWriter(path) as w:
         t = items[0][0] - 0.05
@@ -244,7 +244,8 @@ def test_a_restarted_clock_starts_a_fresh_stream(config, tmp_path):
         try:
             answered = []
             for stamp in (100.0, 100.1, 100.05, 3.0, 3.1):
-                client.put(zio.DEVICE_POSE, msgs.encode_pose_stamped(stamp, "map", np.zeros(3), np.array([0, 0, 0, 1.0])))
+                payload = msgs.encode_pose_stamped(stamp, "map", np.zeros(3), np.array([0, 0, 0, 1.0]))
+                client.put(zio.DEVICE_POSE, payload)
             for _ in range(4):
                 answered.append(msgs.seconds_of(client.footprint()[1].header.stamp))
             status = client.status_where(lambda s: s["inputs"]["device/pose"]["received"] == 5)
@@ -398,17 +399,8 @@ def test_the_run_command_stops_cleanly_on_sigterm(config, tmp_path):
          "--listen", f"tcp/127.0.0.1:{port}", "--state-file", str(state_file), "--prefix", "cli/test"],
         cwd=tmp_path, env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        client = None
-        deadline = time.monotonic() + 20
-        while client is None:
-            assert proc.poll() is None, proc.communicate()
-            assert time.monotonic() < deadline, "the daemon never came up"
-            with socket.socket() as s:
-                up = s.connect_ex(("127.0.0.1", port)) == 0
-            if up:
-                client = RawClient(f"tcp/127.0.0.1:{port}", zio.Keys("cli/test"))
-            else:
-                time.sleep(0.05)
+        wait_listening(proc, port, timeout=20.0)
+        client = RawClient(f"tcp/127.0.0.1:{port}", zio.Keys("cli/test"))
         try:
             client.put(zio.DEVICE_POSE, msgs.encode_pose_stamped(3.0, "map", np.zeros(3), np.array([0, 0, 0, 1.0])))
             _, answer = client.footprint(timeout=5)
