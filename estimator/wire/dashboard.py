@@ -30,7 +30,7 @@ Safe by default:
 Server to page, JSON text frames: ``fleet`` (one summary per robot, at most
 every ``PUSH_PERIOD`` s when something changed, at least every second),
 ``robot`` (the viewed robot's ``Fleet.detail``: only new trajectory and drift
-points after the first) and ``map`` (its occupancy grid, when it changes).
+points after the first, the status only when a new one came) and ``map`` (its occupancy grid, when it changes).
 Page to server: ``{"type": "view", "prefix": P}`` (``null``: the overview).
 ``GET /api/fleet`` is the same state as one JSON document.
 """
@@ -231,6 +231,7 @@ class _Page:
     robot_sent: float = 0.0
     track: tuple[int, int] | None = None  # (epoch, last point id) sent
     drift: int | None = None  # last drift point id sent
+    status_version: int | None = None  # the robot's status version sent
     grid_version: int | None = None
     changed: asyncio.Event = field(default_factory=asyncio.Event)
 
@@ -301,7 +302,7 @@ def make_app(fleet: Fleet, options: DashboardOptions, files: dict[str, bytes] | 
                 if isinstance(doc, dict) and doc.get("type") == "view":
                     prefix = doc.get("prefix")
                     page.view = prefix if isinstance(prefix, str) else None
-                    page.robot_version = page.track = page.drift = page.grid_version = None
+                    page.robot_version = page.track = page.drift = page.grid_version = page.status_version = None
                     page.changed.set()
         finally:
             pusher.cancel()
@@ -337,8 +338,9 @@ async def _push(ws: web.WebSocketResponse, page: _Page, fleet: Fleet) -> None:
         version = mark[1].get(view) if view is not None else None
         if view is not None and version is not None and (
                 version != page.robot_version or now - page.robot_sent >= REFRESH_PERIOD):
-            detail = fleet.detail(view, page.track, page.drift)
+            detail = fleet.detail(view, page.track, page.drift, page.status_version)
             if detail is not None:
+                page.status_version = detail["status_version"]
                 track, drift = detail["track"], detail["drift"]
                 if track["points"]:
                     page.track = (track["epoch"], track["points"][-1][0])

@@ -191,6 +191,7 @@ class Robot:
     last_seen: float = 0.0
     seen: dict[str, float] = field(default_factory=dict)  # kind -> time.time() of its last sample
     status: dict[str, Any] | None = None
+    status_version: int = 0  # bumped with each status taken in
     status_at: float | None = None
     status_periods: collections.deque = field(default_factory=lambda: collections.deque(maxlen=10))
     restarts: int = 0
@@ -338,6 +339,7 @@ class Fleet:
             if robot.status_at is not None:
                 robot.status_periods.append(now - robot.status_at)
         robot.status = to_plain(doc, nonfinite_as_none=True)
+        robot.status_version += 1
         robot.status_at = now
         floor = (doc.get("health") or {}).get("floor") if isinstance(doc.get("health"), dict) else None
         if robot.floor_source != "floor stream" and isinstance(floor, (list, tuple)) and len(floor) >= 3:
@@ -539,7 +541,7 @@ class Fleet:
                 "ellipse": ellipse(view["cov"])}
 
     def detail(self, prefix: str, track_after: tuple[int, int] | None = None,
-               drift_after: int | None = None) -> dict[str, Any] | None:
+               drift_after: int | None = None, status_after: int | None = None) -> dict[str, Any] | None:
         """Everything the robot view shows, or None for an unknown prefix.
 
         Args:
@@ -547,6 +549,8 @@ class Fleet:
             track_after: (epoch, id) of the last trajectory point the client has:
                 only newer points are sent (all of them for another epoch, ``reset``).
             drift_after: id of the last drift point the client has (likewise).
+            status_after: the ``status_version`` the client has: ``status`` is
+                left out when it is still the same (the page keeps its last).
         """
         self.process()
         now = self.clock()
@@ -554,7 +558,10 @@ class Fleet:
             robot = self.robots.get(prefix)
             if robot is None:
                 return None
-            return self._detail(robot, now, track_after, drift_after)
+            detail = self._detail(robot, now, track_after, drift_after)
+            if status_after is not None and status_after == robot.status_version:
+                del detail["status"]
+            return detail
 
     def _detail(self, robot: Robot, now: float, track_after: tuple[int, int] | None,
                 drift_after: int | None) -> dict[str, Any]:
@@ -619,7 +626,7 @@ class Fleet:
         }
         # The status, the capture and the points are plain already (made so as they came): not walked again.
         return to_plain(detail, nonfinite_as_none=True) | {
-            "status": robot.status, "capture": robot.capture,
+            "status": robot.status, "status_version": robot.status_version, "capture": robot.capture,
             "track": {"epoch": robot.track_epoch, "reset": reset, "source": robot.track_source, "points": points},
             "drift": {"reset": drift_reset, "points": drift},
         }

@@ -185,6 +185,7 @@ def test_the_fleet_hears_each_robot_under_the_pattern_and_only_those():
         again = fleet.detail("fleet/r1", track_after=(epoch, d["track"]["points"][1][0]))
         assert [p[1] for p in again["track"]["points"]] == [3.0] and not again["track"]["reset"]
         assert fleet.detail("fleet/r1", track_after=(epoch + 7, 10**6))["track"]["reset"]
+        assert "status" not in fleet.detail("fleet/r1", status_after=d["status_version"])  # the page has it
         summaries = {s["prefix"]: s for s in fleet.summaries()}
         assert summaries["fleet/r1"]["state"] == "ok" and summaries["fleet/r2"]["state"] == "no status"
         json.dumps(fleet.snapshot(), allow_nan=False)  # all of it is plain JSON

@@ -20,6 +20,7 @@ const app = {
   fleet: [],
   view: null,          // prefix of the robot shown, or null: the overview
   detail: null,        // the last "robot" message's detail
+  status: null,        // the robot's last status (a "robot" message leaves it out while it is the same)
   track: [],           // [id, x, y, yaw, stamp]
   trackEpoch: null,
   drift: [],           // [id, heard at (wall clock, s), d[6], std[6], stamp]
@@ -109,7 +110,8 @@ function route() {
   const view = m ? decodeURIComponent(m[1]) : null;
   if (view !== app.view) {
     app.view = view;
-    app.detail = null; app.track = []; app.trackEpoch = null; app.drift = []; app.grid = null; app.bounds = null;
+    app.detail = null; app.status = null; app.track = []; app.trackEpoch = null; app.drift = []; app.grid = null;
+    app.bounds = null;
     sendView();
   }
   $("fleet-view").hidden = view !== null;
@@ -168,6 +170,8 @@ function setBadge(state) {
 
 function onRobot(d) {
   if (!d || d.prefix !== app.view) return;
+  if ("status" in d) app.status = d.status;
+  else d.status = app.status;
   app.detail = d;
   if (d.track.reset || d.track.epoch !== app.trackEpoch) { app.track = []; app.bounds = null; }
   app.trackEpoch = d.track.epoch;
