@@ -251,6 +251,73 @@ def test_a_second_robot_joining_appears_in_the_overview(stack):
     assert s.page.locator("#fleet-view").is_hidden()
 
 
+def _grid_bytes(width: int, height: int, resolution: float, origin: tuple[float, float]) -> bytes:
+    """An OccupancyGrid in map: free inside, a wall round the edge, a 0.5 m pillar at (1.5, 1.5)."""
+    T = msgs.TYPESTORE.types
+    cells = np.zeros((height, width), dtype=np.int8)
+    cells[0, :] = cells[-1, :] = cells[:, 0] = cells[:, -1] = 100
+    i0, j0 = int((1.5 - origin[1]) / resolution), int((1.5 - origin[0]) / resolution)
+    cells[i0 - 5:i0 + 5, j0 - 5:j0 + 5] = 100
+    cells[:5, :5] = -1
+    pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=origin[0], y=origin[1], z=0.0),
+                                       orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0))
+    msg = T[msgs.OCCUPANCY_GRID](
+        header=T["std_msgs/msg/Header"](stamp=msgs.stamp_of(1.0), frame_id="map"),
+        info=T["nav_msgs/msg/MapMetaData"](map_load_time=msgs.stamp_of(1.0), resolution=resolution, width=width,
+                                           height=height, origin=pose),
+        data=cells.reshape(-1))
+    return bytes(msgs.TYPESTORE.serialize_cdr(msg, msgs.OCCUPANCY_GRID))
+
+
+def test_the_navigation_pose_is_drawn_on_its_map_and_the_capture_guides(stack):
+    # What a daemon with a map and a capture adds: <prefix>/pose, <prefix>/map, <prefix>/capture (published here).
+    s, R3 = stack, "fleet/r3"
+    pubs = {k: s.zs.declare_publisher(f"{R3}/{k}") for k in ("pose", "map", "capture", "status")}
+    try:
+        deadline = time.monotonic() + 10.0
+        while not all(p.matching_status.matching for p in pubs.values()):
+            assert time.monotonic() < deadline, "the dashboard never subscribed"
+            time.sleep(0.05)
+        pubs["map"].put(_grid_bytes(80, 60, 0.05, (-1.0, -0.5)))
+        capture = {"next": "pitch the head up to +0.3 rad and back",
+                   "parameters": {"tx": {"sigma": 0.0008, "target": 0.001}, "tz": {"sigma": 0.004, "target": 0.001}}}
+        s.page.goto(s.page.url.split("#")[0] + _hash(R3))
+        yaw = 0.6
+        q = [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
+        for k in range(12):
+            x, y = 0.2 + 0.1 * k, 0.4 + 0.05 * k
+            pubs["pose"].put(msgs.encode_pose_with_covariance(50.0 + 0.1 * k, "map", np.array([x, y, 0.0]), np.array(q),
+                                                              np.diag([4e-4, 1e-4, 0.0, 0.0, 0.0, 1e-3])))
+            pubs["capture"].put(json.dumps(capture).encode())
+            pubs["status"].put(json.dumps({"uptime_s": 1.0 + k, "prefix": R3, "health": {"state": "ok"},
+                                           "tracking": {"state": "ok"}}).encode())
+            time.sleep(0.1)
+        s.page.wait_for_function("() => Number(document.getElementById('marker').dataset.stamp) >= 51.1 - 1e-6",
+                                 timeout=5_000)
+    finally:
+        zio.close_quietly(*pubs.values())
+    m = s.page.evaluate(READ_MARKER)
+    assert m["source"] == "pose"
+    view = json.loads(m["view"])
+    scale = float(view["scale"])
+    x_drawn = view["mx"] + (float(m["px"]) - view["W"] / 2) / scale
+    y_drawn = view["my"] - (float(m["py"]) - view["H"] / 2) / scale
+    assert math.hypot(x_drawn - 1.3, y_drawn - 0.95) * scale < 1.0
+    assert m["rgba"][:3] == [214, 39, 40]
+    # The pillar's cells are drawn black, in the same view.
+    px, py = view["W"] / 2 + (1.5 - view["mx"]) * scale, view["H"] / 2 - (1.5 - view["my"]) * scale
+    rgba = s.page.evaluate("""([x, y]) => Array.from(document.getElementById('map').getContext('2d')
+                                .getImageData(Math.round(x), Math.round(y), 1, 1).data)""", [px, py])
+    assert rgba[:3] == [0, 0, 0], rgba
+    assert "occupancy grid" in s.page.locator("#map-legend").inner_text()
+    assert s.page.locator("#capture-card").is_visible()
+    assert s.page.locator("#capture-next").inner_text().startswith("pitch the head up")
+    assert s.page.get_attribute("#capture-bars .bar[data-param='tx']", "data-progress") == "1.000"
+    assert s.page.get_attribute("#capture-bars .bar[data-param='tz']", "data-progress") == "0.250"
+    assert "ok" in s.page.locator("[data-field='tracking']").inner_text()
+    s.page.screenshot(path=str(s.shots / "dashboard_navigation.png"), full_page=True)
+
+
 def test_the_page_keeps_working_when_the_daemon_restarts(stack):
     s = stack
     s.page.goto(s.page.url.split("#")[0] + _hash(R1))
