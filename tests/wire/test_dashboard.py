@@ -320,3 +320,16 @@ def test_the_command_refuses_bad_usage_with_one_line(capsys):
         busy = taken.getsockname()[1]
         assert cli_main(["dashboard", "--no-multicast", "--http", f"127.0.0.1:{busy}"]) == 2
     assert "cannot listen" in capsys.readouterr().err
+
+
+def test_any_prefix_under_a_double_star_pattern():
+    with listening_fleet("**") as (fleet, pz):
+        pub = pz.declare_publisher("site/a/robot7/footprint/pose")
+        _wait(lambda: pub.matching_status.matching)
+        pub.put(msgs.encode_pose_with_covariance(1.0, "map", np.array([1.0, 2.0, 0.0]), np.array([0, 0, 0, 1.0]),
+                                                 np.eye(6) * 1e-4))
+        _wait(lambda: fleet.samples >= 1)
+        time.sleep(0.2)  # the `**/pose` subscriber's copy is left to the footprint's
+        assert [s["prefix"] for s in fleet.summaries()] == ["site/a/robot7"]
+        assert fleet.detail("site/a/robot7")["pose"]["source"] == "footprint/pose"
+        zio.close_quietly(pub)
