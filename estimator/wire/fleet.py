@@ -94,6 +94,8 @@ BASIS_RESET_RAD = math.radians(1.0)  # a floor normal turned this much re-projec
 STD_NAMES = ("tx", "ty", "tz", "rx", "ry", "rz")
 DETERMINED = (0.02, 0.02)  # m, rad: a parameter known better than this is determined (calib.yaml's rule)
 CHI2_95_2D = 5.991  # the 95 % ellipse of a 2-D Gaussian: Mahalanobis distance squared
+MAX_ROBOTS = 1000  # prefixes kept; samples of more are ignored (counted)
+MAX_GRID_CELLS = 16_000_000  # a larger occupancy grid is not shown (counted as undecodable)
 
 
 def split_key(key: str) -> tuple[str, str] | None:
@@ -257,6 +259,10 @@ class Fleet:
             if len(self._splits) < 100_000:
                 self._splits[key] = split
         if not split[1] or (expected_kind is not None and split[1] != expected_kind):
+            with self.lock:
+                self.ignored += 1
+            return False
+        if split[0] not in self.robots and len(self.robots) >= MAX_ROBOTS:
             with self.lock:
                 self.ignored += 1
             return False
@@ -673,6 +679,8 @@ def _grid_of(msg: Any) -> dict[str, Any]:
     data = np.asarray(msg.data, dtype=np.int8)
     if width <= 0 or height <= 0 or data.size != width * height:
         raise ValueError(f"occupancy grid of {width} x {height} cells with {data.size} values")
+    if data.size > MAX_GRID_CELLS:
+        raise ValueError(f"occupancy grid of {width} x {height} cells: more than {MAX_GRID_CELLS} to show")
     resolution = float(info.resolution)
     if not (math.isfinite(resolution) and resolution > 0):
         raise ValueError(f"occupancy grid resolution {resolution}")
