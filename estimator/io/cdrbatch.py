@@ -152,7 +152,8 @@ def _groups(payloads: Sequence[bytes], msgtype: str) -> list[tuple[list[int], in
         by_length[len(data)].append(i)
     out = []
     for length, members in by_length.items():
-        rows = np.frombuffer(b"".join(payloads[i] for i in members), dtype=np.uint8).reshape(len(members), length)
+        joined = b"".join(payloads[i] for i in members)
+        rows = np.frombuffer(joined, dtype=np.uint8).reshape(len(members), length)
         left = np.arange(len(members))
         while left.size:
             head = members[left[0]]
@@ -161,11 +162,15 @@ def _groups(payloads: Sequence[bytes], msgtype: str) -> list[tuple[list[int], in
                 left = left[1:]
                 continue
             _key, start, count, ranges = layout
-            sub = rows[left]
+            whole = left.size == len(members)
+            sub = rows if whole else rows[left]
             same = np.ones(left.size, dtype=bool)
             for lo, hi in ranges:
                 same &= (sub[:, lo:hi] == sub[0, lo:hi]).all(axis=1)
             chosen = left[same]
+            if whole and same.all():  # the usual case: one layout for the whole stream, no copy
+                out.append((members, start, count, joined))
+                break
             out.append(([members[k] for k in chosen], start, count, rows[chosen].tobytes()))
             left = left[~same]
     return out
