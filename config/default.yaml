@@ -30,6 +30,9 @@ noise:                         # 1-sigma input noise
   joint_position: 0.0005       # rad (m for prismatic joints), per encoder reading
   odom_translation: 0.002      # m, per relative odometry motion
   odom_rotation: 0.002         # rad, per relative odometry motion
+  odom_distance_drift: 0.02    # fraction of the distance driven: wheel odometry's scale error, 1 sigma (how far
+                               #   odometry alone may carry the robot off while the device is lost)
+  odom_turn_drift: 0.03        # fraction of the angle turned: likewise for turning
   floor_distance: 0.005        # m, footprint origin to the floor plane
   floor_angle: 0.005           # rad, footprint z axis to the floor normal
   motion_drift: 0.0            # fraction of a motion's length and angle added as 1 sigma (tracking drift, VIO)

@@ -68,6 +68,8 @@ class NoiseConfig:
     joint_position: float = 0.0005  # rad (or m), per encoder reading
     odom_translation: float = 0.002  # m, per relative odometry motion
     odom_rotation: float = 0.002  # rad, per relative odometry motion
+    odom_distance_drift: float = 0.02  # fraction of the distance driven: wheel odometry's scale error, 1 sigma
+    odom_turn_drift: float = 0.03  # fraction of the angle turned: likewise for turning
     floor_distance: float = 0.005  # m, footprint origin to floor plane
     floor_angle: float = 0.005  # rad, footprint z axis to floor normal
     motion_drift: float = 0.0  # fraction of a motion's length and angle that tracking drift adds as 1 sigma

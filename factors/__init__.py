@@ -19,7 +19,7 @@ from .closed_form import (
 )
 from .floor import align_to_floor, align_to_floor_batch, floor_error, floor_factor, floor_factor_corrected
 from .handeye import handeye_error, handeye_factor, handeye_factor2, motion_covariance, motion_noise
-from ._lie import tangent_basis
+from ._lie import min_rotation_batch, normalize_plane, tangent_basis
 
 __all__ = [
     "ClosedFormDiagnostics",
@@ -36,8 +36,10 @@ __all__ = [
     "handeye_factor",
     "handeye_factor2",
     "height_from_floor",
+    "min_rotation_batch",
     "motion_covariance",
     "motion_noise",
+    "normalize_plane",
     "rotation_from_axes",
     "tangent_basis",
     "translation_direction_pairs",

@@ -66,6 +66,12 @@ class Reason(StrEnum):
     QUEUE_FULL = "queue_full"
     INVALID = "invalid"
     INTERNAL_ERROR = "internal_error"
+    # the navigation map's inputs (wire.inputs, solve.navframe)
+    WRONG_FRAME = "wrong_frame"  # an initial pose not in the navigation map frame (dropped)
+    BAD_COVARIANCE = "bad_covariance"  # an initial pose covariance not finite or with a negative variance (dropped)
+    WHILE_TRACKING_LOST = "while_tracking_lost"  # an initial pose while the device is lost: odometry carries it (kept)
+    BEFORE_FIRST_FOOTPRINT = "before_first_footprint"  # an initial pose held until the first footprint (kept)
+    OUTSIDE_ODOMETRY_SPAN = "outside_odometry_span"  # odometry at its stamp not held: the nearest taken (kept)
 
 
 __all__ = ["DROPPED", "Event", "Reason"]

@@ -75,6 +75,8 @@ class FootprintEstimate:
         map_T_footprint: (4, 4).
         covariance_ros: (6, 6), ROS order (x, y, z, rot x, rot y, rot z), map axes.
         calibration_changed: X changed noticeably: publish /calibration now.
+        robot_stamp: the device stamp on the robot's clock (minus the clock offset in use) [s];
+            None: the clocks are taken as one.
     """
 
     stamp: float
@@ -82,6 +84,7 @@ class FootprintEstimate:
     map_T_footprint: np.ndarray
     covariance_ros: np.ndarray
     calibration_changed: bool = False
+    robot_stamp: float | None = None
 
 
 @dataclass(frozen=True)
@@ -102,6 +105,119 @@ class CalibrationEstimate:
     mount_T_device: np.ndarray
     covariance_ros: np.ndarray
     timing: dict[str, Any] | None = None  # time_offset_s, joint_latency_s, their stds, source: /calibration's attachment
+
+
+@dataclass(frozen=True)
+class InitialPose:
+    """A validated initial pose: where the robot's footprint is in the navigation map (RViz's "2D Pose Estimate").
+
+    Attributes:
+        stamp: header stamp on the robot's clock [s]; 0: now.
+        frame_id: the navigation map frame (checked at the boundary).
+        map_T_footprint: (4, 4), unit rotation.
+        covariance_ros: (6, 6) ROS order (x, y, z, rot x, rot y, rot z), map axes; x, y and yaw are used.
+    """
+
+    stamp: float
+    frame_id: str
+    map_T_footprint: np.ndarray
+    covariance_ros: np.ndarray
+
+
+@dataclass(frozen=True)
+class NavTransform:
+    """One transform for ``<prefix>/tf``: ``parent_T_child`` at ``stamp`` (robot clock) [s]."""
+
+    stamp: float
+    parent: str
+    child: str
+    parent_T_child: np.ndarray
+
+
+@dataclass(frozen=True)
+class NavPose:
+    """The planar footprint in the navigation map (``<prefix>/pose``).
+
+    Attributes:
+        stamp: on the robot's clock [s].
+        frame_id: the navigation map frame.
+        map_T_footprint: (4, 4), z = 0, no roll or pitch.
+        covariance_ros: (6, 6) ROS order, map axes; x, y and yaw filled (their correlations too), the rest 0.
+    """
+
+    stamp: float
+    frame_id: str
+    map_T_footprint: np.ndarray
+    covariance_ros: np.ndarray
+
+
+@dataclass(frozen=True)
+class NavUpdate:
+    """What a ``Localizer`` call asks the daemon to do.
+
+    Attributes:
+        pose: publish on ``<prefix>/pose`` (kept for late joiners).
+        transforms: publish on ``<prefix>/tf``, in order.
+        resend: the transform the re-send timer repeats from now on (its stamp is replaced
+            by the robot's latest time plus ``nav.transform_tolerance``); None: keep the last.
+        map_segment: the device's map is now this map segment (a new one, or one seen
+            before): the estimator is told (``on_map_segment``); None: unchanged.
+        floors: floor planes held while tracking was lost, for the estimator now (they
+            belong to the map the device came back in).
+    """
+
+    pose: NavPose | None = None
+    transforms: tuple[NavTransform, ...] = ()
+    resend: NavTransform | None = None
+    map_segment: int | None = None
+    floors: tuple[FloorSample, ...] = ()
+
+
+@runtime_checkable
+class Localizer(Protocol):
+    """The navigation map over an estimator: what the daemon drives for ``<prefix>/tf``, ``/pose``, ``/initialpose``.
+
+    Every method is called from the daemon's one worker thread, after the
+    estimator has had the same input. Stamps: device stamps as the estimator
+    gives them, robot stamps as the robot sent them. ``state()`` / ``restore()``
+    as for ``Estimator``.
+    """
+
+    def on_footprint(self, answer: FootprintEstimate, event: str) -> NavUpdate:
+        """The estimator's answer to a device pose (``event``: the pose's stream verdict)."""
+        ...
+
+    def on_odom(self, odom: OdomSample) -> NavUpdate | None:
+        """Odometry in (robot clock)."""
+        ...
+
+    def on_robot_time(self, stamp: float) -> NavUpdate | None:
+        """The robot's clock reached ``stamp`` (an odometry or joint-state stamp)."""
+        ...
+
+    def on_floor(self, floor: FloorSample) -> bool:
+        """A floor plane in; True: hand it to the estimator now, False: held (tracking lost)."""
+        ...
+
+    def on_initial_pose(self, pose: InitialPose) -> tuple[NavUpdate | None, list[tuple[str, str]]]:
+        """An initial pose in; the update and the notes on it as ``(reason, detail)``."""
+        ...
+
+    def tick(self, now: float) -> NavUpdate | None:
+        """Called often (``now``: ``time.monotonic()``): tracking loss by the wall clock."""
+        ...
+
+    def state(self) -> dict[str, Any]:
+        """What to save to resume later."""
+        ...
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Resume from a saved state."""
+        ...
+
+    def health(self) -> dict[str, Any]:
+        """For the status (``nav``): tracking, anchoring, segments."""
+        ...
 
 
 @runtime_checkable
@@ -151,9 +267,12 @@ class Estimator(Protocol):
 
 
 # An estimator may also have ``close()`` (threads of its own to stop): the
-# daemon calls it last, after the final ``state()``.
+# daemon calls it last, after the final ``state()``; and ``on_map_segment(segment)``:
+# the device's map changed (a ``Localizer`` decided it), so a floor seen in another
+# map does not hold.
 
 
 __all__ = [
-    "CalibrationEstimate", "DevicePose", "Estimator", "FloorSample", "FootprintEstimate", "JointSample", "OdomSample",
+    "CalibrationEstimate", "DevicePose", "Estimator", "FloorSample", "FootprintEstimate", "InitialPose", "JointSample",
+    "Localizer", "NavPose", "NavTransform", "NavUpdate", "OdomSample",
 ]

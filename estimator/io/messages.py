@@ -34,6 +34,8 @@ _PoseWithCovariance = _T["geometry_msgs/msg/PoseWithCovariance"]
 _Twist = _T["geometry_msgs/msg/Twist"]
 _TwistWithCovariance = _T["geometry_msgs/msg/TwistWithCovariance"]
 _Vector3 = _T["geometry_msgs/msg/Vector3"]
+_Transform = _T["geometry_msgs/msg/Transform"]
+_TransformStamped = _T["geometry_msgs/msg/TransformStamped"]
 
 
 class DecodeError(ValueError):
@@ -143,6 +145,53 @@ def encode_pose_with_covariance(
         ),
     )
     return bytes(TYPESTORE.serialize_cdr(msg, POSE_WITH_COVARIANCE))
+
+
+@dataclass(frozen=True)
+class TransformValue:
+    """One TransformStamped of a TFMessage: ``parent_T_child`` at ``stamp``."""
+
+    stamp: float
+    parent: str
+    child: str
+    translation: np.ndarray  # (3,) m
+    quat_xyzw: np.ndarray  # (4,)
+
+
+def encode_tf_message(transforms: list[tuple[float, str, str, np.ndarray, np.ndarray]]) -> bytes:
+    """CDR bytes of a tf2_msgs/msg/TFMessage.
+
+    Args:
+        transforms: (stamp [s], parent frame, child frame, translation (3,), quaternion xyzw (4,)) each.
+    """
+    items = []
+    for stamp, parent, child, t, q in transforms:
+        tv = [float(v) for v in t]
+        qv = [float(v) for v in q]
+        items.append(_TransformStamped(
+            header=_Header(stamp=stamp_of(stamp), frame_id=parent),
+            child_frame_id=child,
+            transform=_Transform(translation=_Vector3(x=tv[0], y=tv[1], z=tv[2]),
+                                 rotation=_Quaternion(x=qv[0], y=qv[1], z=qv[2], w=qv[3])),
+        ))
+    msg = _T[TF_MESSAGE](transforms=items)
+    return bytes(TYPESTORE.serialize_cdr(msg, TF_MESSAGE))
+
+
+def transforms_from_msg(msg: object) -> list[TransformValue]:
+    """Values of a TFMessage's transforms."""
+    out = []
+    for ts in msg.transforms:  # type: ignore[attr-defined]
+        tr, rot = ts.transform.translation, ts.transform.rotation
+        out.append(TransformValue(seconds_of(ts.header.stamp), ts.header.frame_id, ts.child_frame_id,
+                                  np.array([tr.x, tr.y, tr.z], dtype=float),
+                                  np.array([rot.x, rot.y, rot.z, rot.w], dtype=float)))
+    return out
+
+
+def covariance_from_msg(msg: object) -> np.ndarray:
+    """The (6, 6) covariance of a PoseWithCovarianceStamped (or Odometry) message, ROS order."""
+    return np.asarray(msg.pose.covariance, dtype=float).reshape(6, 6)  # type: ignore[attr-defined]
 
 
 def deserialize(raw: bytes | memoryview, typename: str) -> object:

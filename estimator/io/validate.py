@@ -134,6 +134,36 @@ def check_pose(value: PoseValue, topic: str, report: InputReport, config: Valida
     return PoseValue(stamp, value.frame_id, value.translation, quat, value.child_frame_id)
 
 
+def check_initial_pose(value: PoseValue, covariance: np.ndarray, topic: str, report: InputReport,
+                       config: ValidationConfig, map_frame: str) -> tuple[PoseValue, np.ndarray] | None:
+    """An initial pose (PoseWithCovarianceStamped in the navigation map) checked: frame, pose, covariance.
+
+    Its frame must be ``map_frame`` (``Reason.WRONG_FRAME``: an initial pose is in the navigation map by role,
+    whatever the device calls its own map); the pose as ``check_pose``; the covariance finite with
+    non-negative x, y and yaw variances (``Reason.BAD_COVARIANCE``).
+
+    Returns:
+        (the checked pose, the (6, 6) covariance), or None when it is rejected.
+    """
+    stamp = value.stamp
+    if value.frame_id != map_frame:
+        report.add(topic, stamp, Reason.WRONG_FRAME, f"frame_id {value.frame_id!r}, expected {map_frame!r}")
+        return None
+    pose = check_pose(value, topic, report, config)
+    if pose is None:
+        return None
+    cov = np.asarray(covariance, dtype=float)
+    if cov.size != 36 or not np.all(np.isfinite(cov)):
+        report.add(topic, stamp, Reason.NAN, "covariance holds NaN or inf")
+        return None
+    cov = cov.reshape(6, 6)
+    diag = [float(cov[0, 0]), float(cov[1, 1]), float(cov[5, 5])]
+    if min(diag) < 0.0 or max(abs(float(v)) for v in cov.flat) > MAX_POSITION:
+        report.add(topic, stamp, Reason.BAD_COVARIANCE, f"x, y, yaw variances {diag}: negative or out of range")
+        return None
+    return pose, cov
+
+
 def check_joints(
     value: JointValue,
     topic: str,

@@ -343,7 +343,7 @@ class OnlineEstimator(PassThroughEstimator):
         T, cov = g.footprint_one(map_T_device, F, est.X_inv, est.mount_cov, self.noise,
                                  terms if self.adjust else None, rate)
         changed = self._calibration_changed(est)
-        return FootprintEstimate(stamp, self._frame, T, cov, changed)
+        return FootprintEstimate(stamp, self._frame, T, cov, changed, stamp - self.shifts.odom_at(stamp))
 
     def footprint(
         self, map_T_device: np.ndarray, footprint_T_mount: np.ndarray, floor: np.ndarray | None,

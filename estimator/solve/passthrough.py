@@ -104,6 +104,8 @@ class PassThroughEstimator:
         self._last_joint_arrival = -math.inf  # time.monotonic() of the last joint state
         self._odom: OdomSample | None = None
         self._floor: list[float] | None = None
+        self._map_segment = 0  # the device's map segment (``on_map_segment``); its floor in ``_floors``
+        self._floors: dict[int, list[float]] = {}
         self._last_stamp = 0.0
         self._frame = "map"
         self.poses = 0
@@ -128,8 +130,19 @@ class PassThroughEstimator:
         self._odom = odom
 
     def on_floor(self, floor: FloorSample) -> None:
-        """Hold the latest floor plane (not used by the pass-through)."""
+        """Hold the latest floor plane (not used by the pass-through), the current map segment's."""
         self._floor = [float(v) for v in floor.coef]
+        self._floors[self._map_segment] = self._floor
+
+    def on_map_segment(self, segment: int) -> None:
+        """The device's map is now map segment ``segment``: the floor held is that map's (None before one came).
+
+        ``_floor`` is replaced, never mutated (the online estimator's answer path keys its cache on it).
+        """
+        if segment == self._map_segment:
+            return
+        self._map_segment = int(segment)
+        self._floor = self._floors.get(self._map_segment)
 
     def joints_at(self, stamp: float) -> dict[str, float]:
         """Joint positions at a device stamp: linear between buffered samples, else the latest held.
@@ -165,7 +178,8 @@ class PassThroughEstimator:
         self.poses += 1
         self._last_stamp = pose.stamp
         self._frame = pose.frame_id or self._frame
-        return FootprintEstimate(pose.stamp, self._frame, map_T_footprint, cov)
+        return FootprintEstimate(pose.stamp, self._frame, map_T_footprint, cov,
+                                 robot_stamp=pose.stamp - self.shifts.odom_at(pose.stamp))
 
     def covered(self, stamp: float) -> bool:
         """True when joint states up to a device stamp (on the device clock) have arrived.

@@ -14,6 +14,15 @@ Keys (the interface reference, docs/interface.md): inputs
 ``zenoh.ext`` advanced subscriber with history or a plain ``get``) and
 ``<prefix>/status`` (its fields: ``wire.status``).
 
+With a navigation map (a ``core.interface.Localizer``; ``slamcal run`` always
+has one): input ``<prefix>/initialpose``, outputs ``<prefix>/pose`` (latched)
+and ``<prefix>/tf``. The localizer runs on the worker after the estimator; a
+thread of its own re-sends the latest ``map -> odom`` at ``nav.tf_rate`` Hz,
+stamped the robot's latest time (its newest odometry or joint-state stamp)
+plus ``nav.transform_tolerance`` (a re-send whose stamp would not be newer is
+skipped: tf2 drops repeated stamps): it reads two values the worker sets and
+never waits for the worker.
+
 Log: every rejection and note is logged too, the first of each key and
 reason with its detail, then a count at most every ``wire.status.LOG_PERIOD``
 seconds.
@@ -47,7 +56,11 @@ from estimator.core.interface import (
     Estimator,
     FloorSample,
     FootprintEstimate,
+    InitialPose,
     JointSample,
+    Localizer,
+    NavTransform,
+    NavUpdate,
     OdomSample,
 )
 from estimator.core.kinematics import RobotModel
@@ -103,9 +116,10 @@ class Daemon:
     """
 
     def __init__(self, config: Config, estimator: Estimator, keys: zio.Keys, zsession: zenoh.Session,
-                 state_file: Path | None) -> None:
+                 state_file: Path | None, nav: Localizer | None = None) -> None:
         self.config = config
         self.estimator = estimator
+        self.nav = nav
         self.keys = keys
         self.zsession = zsession
         self.state_file = state_file
@@ -130,12 +144,24 @@ class Daemon:
         self.held_expired = 0  # answered after hold_back without them (the latest joints held)
         robot = getattr(estimator, "robot", None)
         robot_joints = frozenset(robot.joint_names) if isinstance(robot, RobotModel) else None
-        self._decoder = InputDecoder(config.validation, robot_joints)  # on the Zenoh threads
+        self._decoder = InputDecoder(config.validation, robot_joints, config.nav.map_frame)  # on the Zenoh threads
         self._clocks = StreamClocks(config.validation)  # on the worker
         self.subscribers: list[Any] = []
         self.footprint_pub: Any = None
         self.calibration_pub: zio.LatchedPublisher | None = None
         self.status_pub: Any = None
+        # The navigation map's outputs. The re-send thread reads _resend and _robot_latest (each
+        # replaced in one assignment by the worker) and nothing else of the worker's.
+        self.tf_pub: Any = None
+        self.pose_pub: zio.LatchedPublisher | None = None
+        self.input_keys = zio.INPUT_KEYS + (zio.NAV_INPUT_KEYS if nav is not None else ())
+        self._resend: NavTransform | None = None
+        self._robot_latest: float | None = None
+        self._last_tf_stamp = -math.inf  # the newest stamp on <prefix>/tf (re-sends are never older)
+        self._tf_lock = threading.Lock()  # orders the worker's and the re-send thread's TF puts
+        self._stop_tf = threading.Event()
+        self._tf_thread: threading.Thread | None = None
+        self.tf_skipped = 0  # re-sends skipped: the robot's clock had not moved on
 
     # ---- setup / teardown
 
@@ -148,14 +174,27 @@ class Daemon:
         )
         self.calibration_pub = zio.LatchedPublisher(z, self.keys.calibration, zio.cdr_encoding(msgs.POSE_WITH_COVARIANCE))
         self.status_pub = z.declare_publisher(self.keys.status, encoding=zio.JSON_ENCODING)
-        for kind in zio.INPUT_KEYS:
+        if self.nav is not None:
+            self.tf_pub = z.declare_publisher(
+                self.keys.tf, encoding=zio.cdr_encoding(msgs.TF_MESSAGE),
+                congestion_control=zenoh.CongestionControl.BLOCK, express=True,
+            )
+            self.pose_pub = zio.LatchedPublisher(z, self.keys.pose, zio.cdr_encoding(msgs.POSE_WITH_COVARIANCE))
+        for kind in self.input_keys:
             self.subscribers.append(z.declare_subscriber(self.keys.key(kind), self._callback(kind)))
 
     def start_worker(self) -> None:
-        """Start the one thread that calls the estimator."""
+        """Start the one thread that calls the estimator (and the TF re-send thread, with a navigation map)."""
         self._stop_worker.clear()
         self._worker = threading.Thread(target=self._work, name="slamcal-daemon-worker", daemon=True)
         self._worker.start()
+        if self.nav is not None and self._tf_thread is None and self.config.nav.tf_rate > 0:
+            resend = getattr(self.nav, "resend", None)
+            if callable(resend) and self._resend is None:
+                self._resend = resend()  # a restored map -> odom goes out as soon as the robot's clock runs
+            self._stop_tf.clear()
+            self._tf_thread = threading.Thread(target=self._tf_loop, name="slamcal-daemon-tf", daemon=True)
+            self._tf_thread.start()
 
     def undeclare_inputs(self) -> None:
         """Stop receiving (first thing at shutdown)."""
@@ -163,7 +202,11 @@ class Daemon:
         self.subscribers = []
 
     def stop_worker(self, timeout: float = 5.0) -> bool:
-        """Stop the worker; True when it has ended (the estimator is then free to call)."""
+        """Stop the worker (and the TF re-send thread); True when it has ended (the estimator is then free to call)."""
+        self._stop_tf.set()
+        if self._tf_thread is not None:
+            self._tf_thread.join(timeout)
+            self._tf_thread = None
         self._stop_worker.set()
         if self._worker is not None:
             self._worker.join(timeout)
@@ -172,7 +215,7 @@ class Daemon:
 
     def undeclare_outputs(self) -> None:
         """Stop publishing (last thing before the session closes)."""
-        zio.close_quietly(self.footprint_pub, self.calibration_pub, self.status_pub)
+        zio.close_quietly(self.footprint_pub, self.calibration_pub, self.status_pub, self.tf_pub, self.pose_pub)
 
     # ---- Zenoh callbacks (Zenoh threads: decode, validate, enqueue; nothing more)
 
@@ -239,8 +282,13 @@ class Daemon:
                 now = time.monotonic()
                 if now >= next_health:
                     health = self._call("health", self.estimator.health)
+                    nav_health = self._nav_call("health", self.nav.health) if self.nav is not None else None
                     with self._lock:
                         self.counts.health = health if isinstance(health, dict) else {"state": "failed"}
+                        if self.nav is not None:
+                            self.counts.nav = nav_health if isinstance(nav_health, dict) else {"tracking": "failed"}
+                    if self.nav is not None:
+                        self._publish_nav(self._nav_call("tick", self.nav.tick, now))
                     next_health = now + min(0.25, period.status_period / 2)
                 if publish_calibration or now >= next_calibration:
                     self._publish_calibration()
@@ -248,6 +296,8 @@ class Daemon:
                 if now >= next_state and self.state_file is not None:
                     state = self._call("state", self.estimator.state)
                     if isinstance(state, dict):
+                        if self.nav is not None:
+                            state = {"estimator": state, "nav": self._nav_call("state", self.nav.state)}
                         with self._lock:
                             self._pending_state = state
                     next_state = now + period.state_period
@@ -270,6 +320,7 @@ class Daemon:
         with self._lock:
             self.counts.accepted[kind] += 1
         est = self.estimator
+        nav = self.nav
         if kind == zio.DEVICE_POSE:
             pose = DevicePose(v.stamp, v.frame_id, poses.matrix_from_tq(v.translation, v.quat_xyzw), event)
             if self._covered is not None and (self._held or not self._call("covered", self._covered, v.stamp)):
@@ -278,16 +329,130 @@ class Daemon:
             return self._answer(pose, item.t_recv)
         elif kind == zio.JOINT_STATES:
             self._call("on_joints", est.on_joints, JointSample(v.stamp, v.names, v.positions, event))
+            if nav is not None:
+                self._robot_time(v.stamp, event)
+                self._publish_nav(self._nav_call("on_robot_time", nav.on_robot_time, v.stamp))
         elif kind == zio.ODOM:
-            self._call("on_odom", est.on_odom, OdomSample(
-                v.stamp, v.frame_id, v.child_frame_id, poses.matrix_from_tq(v.translation, v.quat_xyzw), event))
+            odom = OdomSample(v.stamp, v.frame_id, v.child_frame_id, poses.matrix_from_tq(v.translation, v.quat_xyzw),
+                              event)
+            self._call("on_odom", est.on_odom, odom)
+            if nav is not None:
+                self._robot_time(v.stamp, event)
+                self._publish_nav(self._nav_call("on_odom", nav.on_odom, odom))
         elif kind == zio.FLOOR:
-            self._call("on_floor", est.on_floor, FloorSample(time.time(), v.coef))
+            floor = FloorSample(time.time(), v.coef)
+            if nav is None or self._nav_call("on_floor", nav.on_floor, floor) is not False:
+                self._call("on_floor", est.on_floor, floor)
+        elif kind == zio.INITIALPOSE and nav is not None:
+            pose_value, cov = v
+            initial = InitialPose(pose_value.stamp, pose_value.frame_id,
+                                  poses.matrix_from_tq(pose_value.translation, pose_value.quat_xyzw), cov)
+            result = self._nav_call("on_initial_pose", nav.on_initial_pose, initial)
+            if result is not None:
+                update, notes = result
+                for reason, detail in notes:
+                    self._count_event(kind, reason, False, detail)
+                self._publish_nav(update)
         return False
+
+    # ---- the navigation map (worker thread)
+
+    def _nav_call(self, name: str, fn: Any, *args: Any) -> Any:
+        """A localizer call, guarded like an estimator call (counted under ``nav.<name>``)."""
+        return self._call(f"nav.{name}", fn, *args)
+
+    def _robot_time(self, stamp: float, event: str) -> None:
+        """The robot's latest time (odometry and joint stamps); a clock reset starts it over."""
+        latest = self._robot_latest
+        if latest is None or stamp > latest or event == Event.CLOCK_RESET:
+            self._robot_latest = float(stamp)
+            if event == Event.CLOCK_RESET:
+                with self._tf_lock:
+                    self._last_tf_stamp = -math.inf
+
+    def _publish_nav(self, update: NavUpdate | None) -> None:
+        """Publish what a localizer call asked for: ``/pose``, ``/tf``; tell the estimator of a new map."""
+        if update is None or not isinstance(update, NavUpdate):
+            return
+        if update.map_segment is not None:
+            hook = getattr(self.estimator, "on_map_segment", None)
+            if callable(hook):
+                self._call("on_map_segment", hook, update.map_segment)
+        for floor in update.floors:
+            self._call("on_floor", self.estimator.on_floor, floor)
+        try:
+            if update.pose is not None:
+                p = update.pose
+                t, q = poses.tq_from_matrix(np.asarray(p.map_T_footprint, dtype=float))
+                cov = np.asarray(p.covariance_ros, dtype=float).reshape(6, 6)
+                if not (np.all(np.isfinite(t)) and np.all(np.isfinite(q)) and np.all(np.isfinite(cov))):
+                    raise ValueError("pose or its covariance not finite")
+                assert self.pose_pub is not None
+                self.pose_pub.put(msgs.encode_pose_with_covariance(p.stamp, p.frame_id, t, q, cov))
+                with self._lock:
+                    self.counts.outputs[zio.POSE] += 1
+            if update.transforms:
+                self._put_tf(update.transforms)
+        except Exception as exc:  # noqa: BLE001 - a bad answer is the localizer's error
+            self.counts.count_estimator_error("nav", f"nav: bad answer: {one_line(exc)}")
+        if update.resend is not None:
+            self._resend = update.resend
+
+    def _put_tf(self, transforms: tuple[NavTransform, ...] | list[NavTransform]) -> None:
+        items = []
+        for tr in transforms:
+            T = np.asarray(tr.parent_T_child, dtype=float)
+            if not (np.all(np.isfinite(T)) and math.isfinite(tr.stamp)):
+                raise ValueError(f"{tr.parent} -> {tr.child} not finite")
+            t, q = poses.tq_from_matrix(T)
+            items.append((tr.stamp, tr.parent, tr.child, t, q))
+        payload = msgs.encode_tf_message(items)
+        with self._tf_lock:
+            self.tf_pub.put(payload)
+            self._last_tf_stamp = max(self._last_tf_stamp, max(tr.stamp for tr in transforms))
+        with self._lock:
+            self.counts.outputs[zio.TF] += 1
+
+    def _tf_loop(self) -> None:
+        """Re-send the latest map -> odom at ``nav.tf_rate``, stamped the robot's latest time plus the tolerance."""
+        period = 1.0 / self.config.nav.tf_rate
+        tolerance = float(self.config.nav.transform_tolerance)
+        next_t = time.monotonic()
+        while not self._stop_tf.is_set():
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -period:  # fell behind (a stalled process): no burst of re-sends
+                next_t = time.monotonic() + period
+                delay = period
+            if self._stop_tf.wait(max(delay, 0.0)):
+                break
+            resend, latest = self._resend, self._robot_latest
+            if resend is None or latest is None:
+                continue
+            stamp = latest + tolerance
+            try:
+                T = np.asarray(resend.parent_T_child, dtype=float)
+                t, q = poses.tq_from_matrix(T)
+                payload = msgs.encode_tf_message([(stamp, resend.parent, resend.child, t, q)])
+                with self._tf_lock:
+                    if stamp <= self._last_tf_stamp:
+                        self.tf_skipped += 1
+                        continue
+                    self.tf_pub.put(payload)
+                    self._last_tf_stamp = stamp
+                with self._lock:
+                    self.counts.outputs[zio.TF] += 1
+            except Exception:  # noqa: BLE001 - the re-send thread must survive anything
+                log.exception("TF re-send failed")
 
     def _answer(self, pose: DevicePose, t_recv: float) -> bool:
         answer = self._call("on_device_pose", self.estimator.on_device_pose, pose)
-        return False if answer is None else self._publish_footprint(answer, t_recv)
+        if answer is None:
+            return False
+        changed = self._publish_footprint(answer, t_recv)
+        if self.nav is not None:  # after the footprint went out: its latency is not the map's
+            self._publish_nav(self._nav_call("on_footprint", self.nav.on_footprint, answer, pose.event))
+        return changed
 
     def _release_held(self, everything: bool = False) -> bool:
         """Answer the held device poses whose joint states came, or that waited ``hold_back``."""
@@ -361,7 +526,7 @@ class Daemon:
             uptime_s=now - self.started,
             prefix=self.keys.prefix,
             estimator=type(self.estimator).__name__,
-            input_keys=zio.INPUT_KEYS,
+            input_keys=self.input_keys,
             rate_interval_s=now - mark_time,
             received_before=mark_counts,
             queue_depth=self.queue.qsize(),
@@ -417,12 +582,22 @@ class Daemon:
             aside = move_aside(path)
             log.error("state file %s unreadable (%s): moved to %s, starting fresh", path, exc, aside)
             return False
+        state = doc["state"]
+        nav_state = None
+        if isinstance(state.get("estimator"), dict) and "nav" in state:  # saved with a navigation map
+            state, nav_state = state["estimator"], state.get("nav")
+        if self.nav is not None and isinstance(nav_state, dict):
+            try:
+                self.nav.restore(nav_state)
+                log.info("state file %s: the navigation map restored", path)
+            except Exception as exc:  # noqa: BLE001 - a stale state must not stop the daemon
+                log.warning("state file %s: the navigation map refused it (%s): starting without", path, exc)
         if doc.get("estimator") != type(self.estimator).__name__:
             log.warning("state file %s is from a %s, not a %s: starting fresh", path, doc.get("estimator"),
                         type(self.estimator).__name__)
             return False
         try:
-            self.estimator.restore(doc["state"])
+            self.estimator.restore(state)
         except Exception as exc:  # noqa: BLE001 - a stale state must not stop the daemon
             log.warning("state file %s: the estimator refused it (%s): starting fresh", path, exc)
             return False
@@ -450,6 +625,7 @@ def run_daemon(
     stop_event: threading.Event | None = None,
     ready: threading.Event | None = None,
     zsession: zenoh.Session | None = None,
+    nav: Localizer | None = None,
 ) -> DaemonReport:
     """Run the daemon until ``stop_event`` is set (tests run it in a thread).
 
@@ -463,6 +639,8 @@ def run_daemon(
         stop_event: set it to stop (the state is saved first).
         ready: set once subscribed (inputs are being received).
         zsession: an open Zenoh session to use (not closed at the end).
+        nav: the navigation map (``<prefix>/tf``, ``/pose``, ``/initialpose``); None: none
+            (``wire.run.make_localizer`` builds slamcal's).
 
     Raises:
         ConfigError: bad prefix, endpoints or robot model.
@@ -475,7 +653,7 @@ def run_daemon(
     else:
         path = Path(state_file) if str(state_file) else None
     try:
-        return _serve(config, estimator, keys, path, connect, listen, stop_event, ready, zsession)
+        return _serve(config, estimator, keys, path, connect, listen, stop_event, ready, zsession, nav)
     finally:
         close = getattr(estimator, "close", None)
         if callable(close):
@@ -488,10 +666,10 @@ def run_daemon(
 def _serve(config: Config, estimator: Estimator, keys: zio.Keys, path: Path | None,
            connect: tuple[str, ...] | list[str], listen: tuple[str, ...] | list[str],
            stop_event: threading.Event, ready: threading.Event | None,
-           zsession: zenoh.Session | None) -> DaemonReport:
+           zsession: zenoh.Session | None, nav: Localizer | None = None) -> DaemonReport:
     own_session = zsession is None
     zs = zsession if zsession is not None else zio.open_session(config.zenoh, connect, listen)
-    daemon = Daemon(config, estimator, keys, zs, path)
+    daemon = Daemon(config, estimator, keys, zs, path, nav)
     report = DaemonReport(state_file=path)
     try:
         daemon.restore_state()
@@ -520,6 +698,8 @@ def _serve(config: Config, estimator: Estimator, keys: zio.Keys, path: Path | No
         if daemon.stop_worker():
             state = daemon._call("state", estimator.state)
             if isinstance(state, dict):
+                if nav is not None:
+                    state = {"estimator": state, "nav": daemon._call("nav.state", nav.state)}
                 daemon.save_state(state)
         else:
             log.error("daemon worker did not stop in time: the state file keeps its last save")

@@ -44,11 +44,14 @@ class InputDecoder:
         validation: the config's validation thresholds.
         robot_joints: the robot model's joints (others are rejected), or None
             to take any.
+        map_frame: the navigation map's frame (``nav.map_frame``): an initial pose must be in it.
     """
 
-    def __init__(self, validation: ValidationConfig, robot_joints: frozenset[str] | None = None) -> None:
+    def __init__(self, validation: ValidationConfig, robot_joints: frozenset[str] | None = None,
+                 map_frame: str = "map") -> None:
         self.validation = validation
         self.robot_joints = robot_joints
+        self.map_frame = map_frame  # the navigation map: an initial pose's frame
 
     def decode(self, kind: str, encoding: str, payload: bytes) -> tuple[Any, InputReport]:
         """The validated value of one sample (None: dropped) and the report of what was wrong.
@@ -87,6 +90,9 @@ class InputDecoder:
             return validate.check_pose(msgs.pose_from_msg(msg), zio.ODOM, report, vc)
         if kind == zio.FLOOR:
             return validate.check_plane(msgs.plane_from_msg(msg), zio.FLOOR, report, vc, time.time())
+        if kind == zio.INITIALPOSE:
+            return validate.check_initial_pose(msgs.pose_from_msg(msg), msgs.covariance_from_msg(msg),
+                                               zio.INITIALPOSE, report, vc, self.map_frame)
         raise KeyError(f"not an input key: {kind}")
 
 

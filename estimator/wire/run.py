@@ -1,7 +1,8 @@
 """``slamcal run``: the daemon with an estimator chosen by name.
 
 The one place the transport layer (``wire``) reaches the solvers
-(``solve``): the daemon itself drives any ``core.interface.Estimator``.
+(``solve``): the daemon itself drives any ``core.interface.Estimator`` and
+``core.interface.Localizer``.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from pathlib import Path
 
 from estimator.config import Config
 from estimator.core.calibration import Calibration
-from estimator.core.interface import Estimator
+from estimator.core.interface import Estimator, Localizer
 from estimator.errors import ConfigError
 from estimator.io.calibfile import read_calibration
 from estimator.solve.passthrough import PassThroughEstimator
@@ -34,6 +35,13 @@ def make_estimator(kind: str, config: Config, calibration: Calibration | None) -
 
         return OnlineEstimator(config, calibration)
     raise ConfigError(f"--estimator: unknown estimator '{kind}' (known: {', '.join(ESTIMATORS)})")
+
+
+def make_localizer(config: Config) -> Localizer:
+    """The navigation map (``estimator.solve.navframe.NavFrame``): ``<prefix>/tf``, ``/pose``, ``/initialpose``."""
+    from estimator.solve.navframe import NavFrame  # lazy, same layer: GTSAM loads with it
+
+    return NavFrame(config)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -64,7 +72,7 @@ def main(args: argparse.Namespace) -> int:
     calibration = read_calibration(args.calibration) if args.calibration is not None else None
     estimator = make_estimator(args.estimator, config, calibration)
     report = run_daemon(config, estimator, prefix=keys.prefix, connect=args.connect, listen=args.listen,
-                        state_file=args.state_file, stop_event=stop)
+                        state_file=args.state_file, stop_event=stop, nav=make_localizer(config))
     for kind, counts in sorted(report.inputs.items()):
         print(f"{keys.key(kind)}: {counts.get('received', 0)} received, {counts.get('accepted', 0)} accepted, "
               f"{counts.get('rejected', 0)} rejected")
@@ -75,4 +83,4 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["ESTIMATORS", "add_arguments", "main", "make_estimator"]
+__all__ = ["ESTIMATORS", "add_arguments", "main", "make_estimator", "make_localizer"]

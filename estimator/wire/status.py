@@ -74,6 +74,18 @@ field                    meaning
 ``state_file``           the state file, ``state_saves`` (writes so far),
                          ``state_errors``, ``restored`` (state was restored
                          at start)
+``nav``                  the navigation map (null without one): ``tracking``
+                         (``waiting``, ``ok``, ``lost``) and ``lost_for_s``,
+                         ``anchor`` (``first_footprint``: no initial pose,
+                         the first footprint is the origin and heading;
+                         ``initialpose``; ``state (...)``) with
+                         ``anchor_note``, ``frames`` (the parent and child
+                         of ``<prefix>/tf``), ``map_segment`` and
+                         ``map_T_devicemap`` (translation, rotation_xyzw,
+                         std of x, y, yaw, ``level``: ``floor`` or
+                         ``footprints``), ``pose`` (the last, with std),
+                         counts (``relocalizations``, ``same_map_returns``,
+                         ``losses``, ``initial_poses``, ``solves``, ...)
 =======================  ======================================================
 
 ``Counters`` holds the counts (the Zenoh callbacks, the worker and the main
@@ -143,6 +155,7 @@ class Counters:
         self.last_footprint_stamp: float | None = None
         self.health: dict[str, Any] = {}
         self.calibration: CalibrationEstimate | None = None
+        self.nav: dict[str, Any] | None = None  # the localizer's health (None: no navigation map)
         self._log_marks: dict[tuple[str, str], tuple[float, int]] = {}  # (key, reason) -> (logged at, count then)
 
     def count_input(self, kind: str, report: InputReport, queued: bool) -> list[LogLine]:
@@ -236,6 +249,7 @@ class Counters:
                 health=dict(self.health),
                 calibration=self.calibration,
                 last_footprint_stamp=self.last_footprint_stamp,
+                nav=None if self.nav is None else dict(self.nav),
             )
 
 
@@ -270,6 +284,7 @@ class StatusSnapshot:
         state_saves: writes of the state file so far.
         state_errors: failed writes.
         restored: the state was restored at start.
+        nav: the navigation map's report (``core.interface.Localizer.health``); None without one.
     """
 
     stamp: float
@@ -298,6 +313,7 @@ class StatusSnapshot:
     state_saves: int
     state_errors: int
     restored: bool
+    nav: dict[str, Any] | None = None
 
 
 def by_key(counter: Mapping[tuple[str, str], int]) -> dict[str, dict[str, int]]:
@@ -366,6 +382,7 @@ def build_status(snap: StatusSnapshot) -> dict[str, Any]:
         "state_saves": snap.state_saves,
         "state_errors": snap.state_errors,
         "restored": snap.restored,
+        "nav": snap.nav,
     }, nonfinite_as_none=True)
 
 

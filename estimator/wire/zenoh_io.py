@@ -13,6 +13,9 @@ key                        dir    type
 ``<prefix>/footprint/pose`` out   geometry_msgs/msg/PoseWithCovarianceStamped
 ``<prefix>/calibration``   out    geometry_msgs/msg/PoseWithCovarianceStamped
 ``<prefix>/status``        out    JSON (application/json)
+``<prefix>/initialpose``   in     geometry_msgs/msg/PoseWithCovarianceStamped
+``<prefix>/tf``            out    tf2_msgs/msg/TFMessage
+``<prefix>/pose``          out    geometry_msgs/msg/PoseWithCovarianceStamped
 =========================  =====  ==============================================
 
 Payloads are CDR bytes with the encoding ``application/cdr;<ros type>``.
@@ -57,7 +60,8 @@ POSE = "pose"  # out: PoseWithCovarianceStamped, the planar footprint in map
 MAP = "map"  # out: OccupancyGrid in map
 
 INPUT_KEYS = (DEVICE_POSE, JOINT_STATES, ODOM, FLOOR)
-OUTPUT_KEYS = (FOOTPRINT_POSE, CALIBRATION, STATUS)
+NAV_INPUT_KEYS = (INITIALPOSE,)  # the daemon's inputs when it runs a navigation map (wire.run does)
+OUTPUT_KEYS = (FOOTPRINT_POSE, CALIBRATION, STATUS, TF, POSE)
 
 #: The ROS type of each contract key (``None``: JSON, not CDR).
 KEY_TYPES: dict[str, str | None] = {
@@ -69,6 +73,9 @@ KEY_TYPES: dict[str, str | None] = {
     FOOTPRINT_POSE: msgs.POSE_WITH_COVARIANCE,
     CALIBRATION: msgs.POSE_WITH_COVARIANCE,
     STATUS: None,
+    INITIALPOSE: msgs.POSE_WITH_COVARIANCE,
+    TF: msgs.TF_MESSAGE,
+    POSE: msgs.POSE_WITH_COVARIANCE,
 }
 
 # TopicsConfig field -> key relative to the prefix.
@@ -166,6 +173,18 @@ class Keys:
     @property
     def status(self) -> str:
         return self.key(STATUS)
+
+    @property
+    def initialpose(self) -> str:
+        return self.key(INITIALPOSE)
+
+    @property
+    def tf(self) -> str:
+        return self.key(TF)
+
+    @property
+    def pose(self) -> str:
+        return self.key(POSE)
 
 
 def topic_to_relative(topic: str, topics: TopicsConfig | None = None) -> str:
