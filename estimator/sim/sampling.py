@@ -42,7 +42,8 @@ class SimOptions:
     joint_noise: float = 0.0005  # rad (m for prismatic), per encoder reading
     odom_translation_noise: float = 0.001  # m, white, on odom_T_footprint
     odom_rotation_noise: float = 0.001  # rad, white, on odom_T_footprint
-    odom_drift: float = 0.005  # relative scale error of odometry distance and turning (sign per seed)
+    odom_drift: float | None = None  # relative scale error of odometry distance and turning (sign per seed);
+    #   None: 0.005, and navigate draws 1-2 % distance, 1-3 % turning
     floor_angle_noise: float = 0.001  # rad, tilt of each /floor normal
     floor_offset_noise: float = 0.001  # m, of each /floor d
     lag: float | None = None  # s the joint states lag the joints; None: 0.15 for swing, else 0
@@ -52,6 +53,15 @@ class SimOptions:
     yaw_joint: str | None = None  # the head joint turning about up; None: found in the URDF
     pitch_joint: str | None = None  # the head joint turning about a horizontal axis; None: found
     extrinsic_guess: bool = True  # write the nominal mounting as extrinsic_guess in config.yaml
+    tracking_loss: float = 8.0  # s (navigate): the device is lost this long halfway, then relocalizes in a new map
+    initial_pose: bool = True  # (navigate) write /initialpose: the true footprint in map early in the session
+
+    # Fields only navigate uses: left out of other scenarios' truth/scenario.yaml.
+    NAVIGATE_ONLY = ("tracking_loss", "initial_pose")
+
+    def resolved_odom_drift(self) -> float:
+        """``odom_drift``, None resolved to 0.005 (navigate draws its own when None)."""
+        return 0.005 if self.odom_drift is None else self.odom_drift
 
     def check(self) -> None:
         """Reject option values that cannot make a session.
@@ -69,7 +79,7 @@ class SimOptions:
                 raise InputError(f"simulate: {f.name} must be finite, got {value}")
             if f.name.endswith("_noise") and value < 0:
                 raise InputError(f"simulate: {f.name} must be >= 0, got {value}")
-        if self.odom_drift < 0 or self.odom_drift > 0.2:
+        if self.odom_drift is not None and not 0 <= self.odom_drift <= 0.2:
             raise InputError(f"simulate: odom_drift must be in [0, 0.2], got {self.odom_drift}")
         if self.lag is not None and abs(self.lag) > 2.0:
             raise InputError(f"simulate: lag must be within 2 s, got {self.lag}")

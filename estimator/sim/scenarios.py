@@ -5,8 +5,9 @@ turn or drive the base, turn while sweeping, swing the head) that append to
 per-joint ``Channel``s (eased steps plus ramped sine waves) and to the base's
 yaw channel and drives, and label each span of time with its motion kind
 (``segments``). ``build_timeline`` makes each scenario's (the list is in
-``estimator.sim.simulate``'s docstring); ``duration`` sets the length of swing
-and drift and stretches or squeezes the fixed choreographies of the others.
+``estimator.sim.simulate``'s docstring); ``duration`` sets the length of swing,
+drift and navigate (navigate's tour takes as many legs as fit, at the same
+speeds) and stretches or squeezes the fixed choreographies of the others.
 Nothing here is random.
 """
 
@@ -20,12 +21,21 @@ import numpy as np
 
 from estimator.errors import ConfigError, InputError
 
-SCENARIOS = ("bidir", "rover", "rover-nofloor", "swing", "drift", "faults")
+SCENARIOS = ("bidir", "rover", "rover-nofloor", "swing", "drift", "faults", "navigate")
 
 # Default length [s] of each scenario (bidir, rover and faults are fixed
 # choreographies: --duration stretches or squeezes them).
-DEFAULT_DURATION = {"bidir": None, "rover": None, "rover-nofloor": None, "swing": 40.0, "drift": 600.0, "faults": None}
-MIN_DURATION = {"bidir": 5.0, "rover": 5.0, "rover-nofloor": 5.0, "swing": 8.0, "drift": 10.0, "faults": 12.0}
+DEFAULT_DURATION = {"bidir": None, "rover": None, "rover-nofloor": None, "swing": 40.0, "drift": 600.0, "faults": None,
+                    "navigate": 240.0}
+MIN_DURATION = {"bidir": 5.0, "rover": 5.0, "rover-nofloor": 5.0, "swing": 8.0, "drift": 10.0, "faults": 12.0,
+                "navigate": 30.0}
+
+# The navigate scenario's tour: legs (m) round a block of corridors, each followed by a left turn.
+TOUR_LEGS = (8.0, 5.0, 8.0, 5.0)
+TOUR_SPEED = 0.4  # m/s, peak of each leg
+TOUR_TURN_SPEED = 0.5  # rad/s, peak of each corner's turn
+# While driving the head scans: (amplitude [rad], frequency [Hz]) of the yaw and the pitch joint.
+TOUR_SCAN = ((0.7, 0.08), (0.25, 0.13))
 
 
 def ease(s: np.ndarray) -> np.ndarray:
@@ -155,15 +165,28 @@ class Timeline:
         self.segments.append(("mixed", t0, t1))
         self.t = t1
 
-    def swing(self, duration: float, waves: dict[str, tuple[float, float]], ramp: float) -> None:
-        """Swing head joints as sine waves ``{name: (amplitude, frequency)}`` (kept inside the limits) for ``duration`` s."""
-        t0, t1 = self.t, self.t + duration
+    def _waves(self, t0: float, t1: float, waves: dict[str, tuple[float, float]], ramp: float) -> None:
+        """Sine waves ``{name: (amplitude, frequency)}`` on head joints over [t0, t1], kept inside the limits."""
         for name, (amplitude, frequency) in waves.items():
             center = self.head[name].end()
             lim = self.limits[name]
             room = min(lim.clip(center + 10.0) - center, center - lim.clip(center - 10.0))
             amplitude = float(min(amplitude, room))
             self.head[name].waves.append((t0, t1, amplitude, frequency, ramp))
+
+    def swing(self, duration: float, waves: dict[str, tuple[float, float]], ramp: float) -> None:
+        """Swing head joints as sine waves ``{name: (amplitude, frequency)}`` (kept inside the limits) for ``duration`` s."""
+        t0, t1 = self.t, self.t + duration
+        self._waves(t0, t1, waves, ramp)
+        self.segments.append(("mixed", t0, t1))
+        self.t = t1
+
+    def drive_scanning(self, distance: float, speed: float, waves: dict[str, tuple[float, float]]) -> None:
+        """Drive straight ahead by ``distance`` [m] while head joints swing as ``waves``: one mixed segment."""
+        t0 = self.t
+        t1 = t0 + eased_duration(distance, speed)
+        self.drives.append((t0, t1, distance, self.yaw.end()))
+        self._waves(t0, t1, waves, ramp=min(2.0, (t1 - t0) / 4))
         self.segments.append(("mixed", t0, t1))
         self.t = t1
 
@@ -271,6 +294,40 @@ def build_timeline(scenario: str, duration: float | None, yaw: str | None, pitch
             i += 1
         tl.still(total - tl.t)
         return tl
+    elif scenario == "navigate":
+        # A tour of a building: legs round a block of corridors, the head scanning
+        # (yaw and pitch waves) while driving; at each corner a stop, a pitch sweep
+        # and a left turn; as many legs as fit (the last one shortened), then still.
+        total = duration if duration is not None else DEFAULT_DURATION["navigate"]
+        (yaw_amp, yaw_freq), (pitch_amp, pitch_freq) = TOUR_SCAN
+        scan = {need(yaw, "yaw"): (yaw_amp, yaw_freq), need(pitch, "pitch"): (pitch_amp, pitch_freq)}
+        corner = [
+            lambda: tl.still(1.0),
+            pitch_sweep,
+            lambda: tl.still(1.0),
+            lambda: tl.turn(math.pi / 2, TOUR_TURN_SPEED),
+            lambda: tl.still(1.0),
+        ]
+        tl.still(3.0)
+        leg = 0
+        while True:
+            distance = TOUR_LEGS[leg % len(TOUR_LEGS)]
+            room = total - 1.0 - tl.t
+            if eased_duration(distance, TOUR_SPEED) > room:
+                distance = 2.0 * TOUR_SPEED * room / math.pi  # the eased leg that just fits
+                if distance >= 0.5:
+                    tl.drive_scanning(distance, TOUR_SPEED, scan)
+                break
+            tl.drive_scanning(distance, TOUR_SPEED, scan)
+            leg += 1
+            saved = copy.deepcopy(tl.__dict__)
+            for step in corner:
+                step()
+            if tl.t > total - 1.0:
+                tl.__dict__.update(saved)
+                break
+        tl.still(total - tl.t)
+        return tl
     else:
         raise ConfigError(f"simulate: unknown scenario '{scenario}' (known: {', '.join(SCENARIOS)})")
     if duration is not None:
@@ -278,5 +335,5 @@ def build_timeline(scenario: str, duration: float | None, yaw: str | None, pitch
     return tl
 
 
-__all__ = ["DEFAULT_DURATION", "MIN_DURATION", "SCENARIOS", "Channel", "Limits", "Timeline", "build_timeline", "ease",
-           "eased_duration"]
+__all__ = ["DEFAULT_DURATION", "MIN_DURATION", "SCENARIOS", "TOUR_LEGS", "TOUR_SCAN", "TOUR_SPEED", "TOUR_TURN_SPEED",
+           "Channel", "Limits", "Timeline", "build_timeline", "ease", "eased_duration"]

@@ -14,7 +14,11 @@ written beside the session:
     DIR/truth/extrinsic.tum     X(t) at each device stamp (changes only by drift)
     DIR/truth/footprint.tum     map_T_footprint at each device stamp
     DIR/truth/scenario.yaml     seed, options, map_T_odom, floor, lag, clock offset,
-                                faults, jumps and motion segments
+                                faults, jumps and motion segments (navigate: its navigation section)
+    DIR/truth/footprint_map.tum (navigate) map_T_footprint in the navigation map (z up, the floor
+                                at z = 0) at every device-grid stamp, the tracking loss included
+    DIR/truth/map_odom.tum      (navigate) the true map -> odom at each /odom stamp: composed with
+                                that /odom message it gives the true footprint in the navigation map
     DIR/calibration_supplied.yaml   (swing only) a calibration about 1 deg and 5 mm off
 
 Scenarios (the head joints are found in the URDF: the one nearest the mount
@@ -29,9 +33,29 @@ turning about up, and the one turning about a horizontal axis):
     drift          head sweeps, base turns and drives, both at once now and then, while X
                    drifts smoothly by about 2 deg and a few mm: X(t) = X0 * drift(t) (600 s)
     faults         bidir plus every kind of bad input, each in truth/scenario.yaml's faults
+    navigate       the base tours a building (legs of 8 and 5 m round a block of corridors at
+                   0.4 m/s, a stop, a pitch sweep and a left turn at each corner) while the
+                   head scans; the odometry drifts (distance scale 1-2 % off, turning 1-3 %);
+                   halfway the device loses tracking for 8 s (no device pose, no floor) and
+                   relocalizes in a new device map (y-up, another origin and heading; the
+                   floor comes in the map current at its time); /initialpose, the true
+                   footprint in the navigation map 1 s in (240 s)
 
-``duration`` sets the length of swing and drift, and stretches or squeezes
-the fixed choreographies of bidir, rover and faults (speeds scale with it).
+``duration`` sets the length of swing, drift and navigate (navigate: as many
+legs of the tour as fit), and stretches or squeezes the fixed choreographies
+of bidir, rover and faults (speeds scale with it).
+
+The navigate scenario has two maps besides odom: the navigation map ``map``
+(z up, the floor at z = 0: what a navigation stack plans in; /initialpose is
+in it) and the device's maps (``device_map``, each y-up, the frame of
+/device/pose and /floor, whose frame_id is ``map`` too, as many devices name
+it). ``truth/footprint.tum`` holds the footprint in the device map current at
+each device stamp, ``truth/footprint_map.tum`` in the navigation map;
+scenario.yaml's ``navigation`` section gives each device map's
+``T_map_devicemap`` and floor, the loss (last and first device pose around
+it, the odometry's own drift over it), the relocalization stamp and the
+initial pose; its top-level ``map_T_odom`` and ``floor_coef`` are the first
+device map's.
 
 Times: the device clock is the reference ("true time"). Robot stamps
 (joints, odometry) are ``true time + clock_offset`` (plus ``clock_drift``
@@ -69,8 +93,10 @@ from estimator.config import Config
 from estimator.core import poses
 from estimator.core.plain import to_plain
 from estimator.errors import ConfigError, InputError, SessionError
+from estimator.io import messages as msgs
 from estimator.io.bags import SessionWriter
 from estimator.io.trajectories import format_tum, read_tum
+from estimator.sim import navigate as nav
 from estimator.sim.faults import Fault, inject_faults
 from estimator.sim.robots import ROBOTS, SimRobot, load_robot, robot_config_path, robots_dir
 from estimator.sim.sampling import (
@@ -282,22 +308,30 @@ def _joint_stream(motion: _Motion, clock: _Clock, t_end: float, options: SimOpti
     return joints, joint_true
 
 
-def _odom_stream(motion: _Motion, clock: _Clock, t_end: float, options: SimOptions,
-                 ss: np.random.SeedSequence) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Odometry stamps [ns, robot clock], log times [ns, true time] and odom_T_footprint (N, 4, 4).
+MOVING_BASE = ("rover", "rover-nofloor", "drift", "navigate")  # the scenarios with /odom
 
-    Drives and turns, with scale errors (a slow drift) and white noise; none
-    outside the scenarios with a moving base.
+
+def _odom_scale(draws: _Draws, options: SimOptions) -> tuple[float, float]:
+    """The odometry's distance and turning scale (1 + a signed error; 1 without noise)."""
+    drift = options.resolved_odom_drift()
+    signs = draws.odom_signs
+    return (1.0 + (signs[0] * drift if options.noise else 0.0), 1.0 + (signs[1] * drift if options.noise else 0.0))
+
+
+def _odom_stream(motion: _Motion, clock: _Clock, t_end: float, options: SimOptions, ss: np.random.SeedSequence,
+                 scale: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Odometry stamps [ns, robot clock], log times [ns, true time], odom_T_footprint (N, 4, 4), true times [s].
+
+    Drives and turns, with scale errors (``scale``: distance, turning; a slow
+    drift) and white noise; none outside the scenarios with a moving base.
     """
-    if motion.scenario not in ("rover", "rover-nofloor", "drift"):
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 4, 4))
+    if motion.scenario not in MOVING_BASE:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 4, 4)), np.zeros(0)
     odom_rel = grid_ns(options.odom_rate, -clock.margin, t_end + clock.margin, motion.draws.odom_phase)
     odom_stamp = written_ns(clock.start_ns + clock.offset_ns + drifted_ns(odom_rel, clock.drift))
     odom_true = true_s(odom_stamp - clock.offset_ns - clock.start_ns, clock.drift)
     odom_log = clock.start_ns + np.rint(odom_true * 1e9).astype(np.int64)  # received when sent
-    signs = motion.draws.odom_signs
-    scale_d = 1.0 + (signs[0] * options.odom_drift if options.noise else 0.0)
-    scale_r = 1.0 + (signs[1] * options.odom_drift if options.noise else 0.0)
+    scale_d, scale_r = scale
     ox, oy, oyaw, _ = motion.tl.base(odom_true, scale_d, scale_r)
     odom_T = planar(ox, oy, oyaw)
     if options.noise:
@@ -305,41 +339,57 @@ def _odom_stream(motion: _Motion, clock: _Clock, t_end: float, options: SimOptio
                                   (options.odom_translation_noise, options.odom_translation_noise,
                                    options.odom_rotation_noise))
         odom_T = planar(ox + nx, oy + ny, oyaw + nyaw)
-    return odom_stamp, odom_log, odom_T
+    return odom_stamp, odom_log, odom_T, odom_true
 
 
-def _floor_stream(scenario: str, draws: _Draws, t_end: float, options: SimOptions,
-                  ss: np.random.SeedSequence) -> tuple[np.ndarray, np.ndarray]:
+def _floor_stream(scenario: str, draws: _Draws, t_end: float, options: SimOptions, ss: np.random.SeedSequence,
+                  navigation: tuple[nav.NavDraws, nav.TrackingLoss] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The floor as the device sees it: times [ns from the start] and planes (K, 4), tilted and offset by noise.
 
-    A /floor message has no header: its time is its log time. None in rover-nofloor.
+    A /floor message has no header: its time is its log time. None in
+    rover-nofloor. With ``navigation`` (navigate): none during the tracking
+    loss, each in the device map current at its time.
     """
     has_floor = scenario != "rover-nofloor"
     floor_rel = grid_ns(options.floor_rate, 0.0, t_end, 0.0) if has_floor else np.zeros(0, dtype=np.int64)
-    normal, floor_coef = draws.normal, draws.floor_coef
-    floor_coefs = np.tile(floor_coef, (len(floor_rel), 1))
+    floor_coefs = np.tile(draws.floor_coef, (len(floor_rel), 1))
+    if navigation is not None:
+        nav_draws, loss = navigation
+        floor_rel = floor_rel[~loss.lost(floor_rel)]
+        floor_coefs = np.stack([nav_draws.floor_coef(k) for k in loss.segment(floor_rel)])
     if options.noise and has_floor:
         f_rng = np.random.default_rng(ss)
         for i in range(len(floor_coefs)):
+            normal, offset = floor_coefs[i, :3].copy(), floor_coefs[i, 3]
             tilt = f_rng.normal(0.0, options.floor_angle_noise, 3)
             tilt -= (tilt @ normal) * normal  # a tilt about a horizontal axis
             n = Rotation.from_rotvec(tilt).apply(normal)
-            floor_coefs[i] = [*n, floor_coef[3] + f_rng.normal(0, options.floor_offset_noise)]
+            floor_coefs[i] = [*n, offset + f_rng.normal(0, options.floor_offset_noise)]
     return floor_rel, floor_coefs
 
 
 def _scenario_doc(robot: str, rob: SimRobot, scenario: str, seed: int, options: SimOptions, tl: Timeline,
                   draws: _Draws, clock: _Clock, dev_stamp: np.ndarray, faults: list[Fault],
-                  jumps: list[list[float]]) -> dict[str, Any]:
-    """truth/scenario.yaml: the seed, the options as used, the frames, the true floor, clock and faults, the segments."""
+                  jumps: list[list[float]], navigation: dict[str, Any] | None = None) -> dict[str, Any]:
+    """truth/scenario.yaml: the seed, the options as used, the frames, the true floor, clock and faults, the segments.
+
+    ``navigation`` (navigate only) is written as its ``navigation`` section.
+    """
     start_ns = clock.start_ns
     d = draws
-    return {
+    used = dataclasses.asdict(options)
+    if scenario == "navigate":
+        used["odom_drift"] = options.odom_drift  # None: drawn (navigation.odom_scale)
+    else:
+        used["odom_drift"] = options.resolved_odom_drift()
+        for name in SimOptions.NAVIGATE_ONLY:
+            del used[name]
+    doc = {
         "robot": rob.name,
         "robot_config": str(robot_config_path(robot).resolve()),
         "scenario": scenario,
         "seed": int(seed),
-        "options": {**dataclasses.asdict(options), "duration": float(tl.t), "lag": float(clock.lag),
+        "options": {**used, "duration": float(tl.t), "lag": float(clock.lag),
                     "joint_phase": float(d.joint_phase), "odom_phase": float(d.odom_phase)},
         "map_frame": MAP_FRAME,
         "odom_frame": ODOM_FRAME,
@@ -350,7 +400,7 @@ def _scenario_doc(robot: str, rob: SimRobot, scenario: str, seed: int, options: 
         "map_T_odom": poses.to_tq_dict(d.map_T_odom),
         "floor_coef": [float(v) for v in d.floor_coef],  # the true floor in map, unit normal up
         "floor_published": scenario != "rover-nofloor",
-        "odom_published": scenario in ("rover", "rover-nofloor", "drift"),
+        "odom_published": scenario in MOVING_BASE,
         "joint_lag": float(clock.lag),  # s: a joint state reports the joints this long before its stamp
         "clock_offset": float(options.clock_offset),  # s: robot stamps minus device stamps (at the start)
         "clock_drift": float(options.clock_drift),  # s/s: robot clock rate minus 1
@@ -363,15 +413,19 @@ def _scenario_doc(robot: str, rob: SimRobot, scenario: str, seed: int, options: 
         "segments": [{"kind": k, "t0": (start_ns + a * 1e9) / 1e9, "t1": (start_ns + b * 1e9) / 1e9}
                      for k, a, b in tl.segments if b > a],
     }
+    if navigation is not None:
+        doc["navigation"] = navigation
+    return doc
 
 
 def _write_truth(folder: Path, rob: SimRobot, scenario: str, draws: _Draws, options: SimOptions,
                  kept_ns: np.ndarray, mount_T_device: np.ndarray, map_T_footprint: np.ndarray,
-                 scenario_doc: dict[str, Any]) -> None:
+                 scenario_doc: dict[str, Any], extra: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> None:
     """robot.urdf, config.yaml, truth/ and (swing) calibration_supplied.yaml into ``folder``.
 
     The truth holds one line per device stamp written (the gap has none), each
-    stamp exactly as written (nine decimals of whole nanoseconds).
+    stamp exactly as written (nine decimals of whole nanoseconds); ``extra``
+    adds more trajectories ``{file name: (stamps [ns], poses (N, 4, 4))}``.
     """
     (folder / "truth").mkdir()
     shutil.copyfile(rob.model.urdf, folder / "robot.urdf")
@@ -380,6 +434,8 @@ def _write_truth(folder: Path, rob: SimRobot, scenario: str, draws: _Draws, opti
     (folder / "truth" / "extrinsic.yaml").write_text(yaml.safe_dump(ext_doc, sort_keys=False, default_flow_style=None))
     for name, T in (("extrinsic.tum", mount_T_device), ("footprint.tum", map_T_footprint)):
         (folder / "truth" / name).write_text(format_tum(kept_ns, T, stamps_ns=True, decimals=12))
+    for name, (stamps, T) in (extra or {}).items():
+        (folder / "truth" / name).write_text(format_tum(stamps, T, stamps_ns=True, decimals=12))
     (folder / "truth" / "scenario.yaml").write_text(yaml.safe_dump(to_plain(scenario_doc), sort_keys=False,
                                                                    default_flow_style=None))
     if scenario == "swing":
@@ -437,8 +493,16 @@ def write_session(robot: str, scenario: str, seed: int, out: str | Path, options
     rob = load_robot(robot, options.yaw_joint, options.pitch_joint)
     lag = options.lag if options.lag is not None else (0.15 if scenario == "swing" else 0.0)
 
-    truth_ss, dev_ss, joint_ss, odom_ss, floor_ss = np.random.SeedSequence(seed).spawn(5)
+    truth_ss, dev_ss, joint_ss, odom_ss, floor_ss, nav_ss = np.random.SeedSequence(seed).spawn(6)
     draws = _draw_truth(np.random.default_rng(truth_ss), rob, options)
+    nav_draws = None
+    odom_scale = _odom_scale(draws, options)
+    if scenario == "navigate":
+        # The device's first map is where odom lies through the navigation map; the odometry's scales are drawn.
+        nav_draws = nav.draw_navigation(np.random.default_rng(nav_ss), draws.odom_signs, options.odom_drift,
+                                        options.noise)
+        draws = dataclasses.replace(draws, map_T_odom=nav_draws.devicemap_T_map[0] @ nav_draws.map_T_odom)
+        odom_scale = nav_draws.odom_scale
 
     # The choreography.
     duration = options.duration if options.duration is not None else DEFAULT_DURATION[scenario]
@@ -456,22 +520,38 @@ def write_session(robot: str, scenario: str, seed: int, out: str | Path, options
     log.info("simulating %s/%s seed %d: %.1f s, %d device poses", rob.name, scenario, seed, t_end, len(dev_rel))
     map_T_footprint, mount_T_device, map_T_device = _device_truth(motion, dev_t)
     dev_stamp = clock.start_ns + dev_rel
+    loss = None
+    if nav_draws is not None:
+        # Halfway the device is lost, then relocalizes in its second map.
+        loss = nav.tracking_loss(dev_rel, t_end, options.tracking_loss)
+        segment = loss.segment(dev_rel)
+        map_T_footprint = nav.into_device_maps(map_T_footprint, segment, nav_draws)
+        map_T_device = nav.into_device_maps(map_T_device, segment, nav_draws)
 
     # The measured streams, then the faults.
     device = _device_stream(map_T_device, dev_stamp, options, dev_ss)
     joints, joint_true = _joint_stream(motion, clock, t_end, options, joint_ss)
-    odom_stamp, odom_log, odom_T = _odom_stream(motion, clock, t_end, options, odom_ss)
-    floor_rel, floor_coefs = _floor_stream(scenario, draws, t_end, options, floor_ss)
+    odom_stamp, odom_log, odom_T, odom_true = _odom_stream(motion, clock, t_end, options, odom_ss, odom_scale)
+    floor_rel, floor_coefs = _floor_stream(scenario, draws, t_end, options, floor_ss,
+                                           None if loss is None else (nav_draws, loss))
     faults: list[Fault] = []
     jumps: list[list[float]] = []
     if scenario == "faults":
         device, faults, jumps = inject_faults(device, joints, dev_t, joint_true, t_end, clock.start_ns,
                                               draws.normal, draws.jump_dir)
+    extra: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    initial: tuple[int, int, np.ndarray, np.ndarray] | None = None
+    navigation = None
+    if nav_draws is not None and loss is not None:
+        device = [r for r, lost in zip(device, loss.lost(dev_rel)) if not lost]
+        extra, initial, navigation = _navigation_truth(motion, nav_draws, loss, clock, options, dev_t, dev_stamp,
+                                                       odom_stamp, odom_T, odom_true)
 
     # Truth at every device stamp written (one line per stamp; the gap has none).
     kept = np.array(sorted({r[0] for r in device}))
     index = np.searchsorted(dev_stamp, kept)
-    scenario_doc = _scenario_doc(robot, rob, scenario, seed, options, tl, draws, clock, dev_stamp, faults, jumps)
+    scenario_doc = _scenario_doc(robot, rob, scenario, seed, options, tl, draws, clock, dev_stamp, faults, jumps,
+                                 navigation)
 
     # Write everything into a scratch folder, then move it into place.
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -481,9 +561,9 @@ def write_session(robot: str, scenario: str, seed: int, out: str | Path, options
     scratch.mkdir()
     try:
         _write_truth(scratch, rob, scenario, draws, options, kept, mount_T_device[index], map_T_footprint[index],
-                     scenario_doc)
+                     scenario_doc, extra)
         counts = _write_bag(scratch / "session", rob, device, joints, odom_stamp, odom_T, odom_log,
-                            floor_rel + clock.start_ns, floor_coefs)
+                            floor_rel + clock.start_ns, floor_coefs, initial)
         _move_into_place(scratch, out, force)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
@@ -491,6 +571,36 @@ def write_session(robot: str, scenario: str, seed: int, out: str | Path, options
     log.info("wrote %s: %d device poses, %d joint states, %d odometry, %d floor, %d faults",
              out, *counts, len(faults))
     return result
+
+
+def _navigation_truth(motion: _Motion, draws: nav.NavDraws, loss: nav.TrackingLoss, clock: _Clock,
+                      options: SimOptions, dev_t: np.ndarray, dev_stamp: np.ndarray, odom_stamp: np.ndarray,
+                      odom_T: np.ndarray, odom_true: np.ndarray) -> tuple[dict, tuple | None, dict[str, Any]]:
+    """The navigate truth: footprint_map.tum, map_odom.tum, the /initialpose, scenario.yaml's navigation section."""
+    tl = motion.tl
+    true_base = planar(*tl.base(dev_t)[:3])
+    map_odom = nav.map_odom_truth(draws, planar(*tl.base(odom_true)[:3]), odom_T)
+    extra = {"footprint_map.tum": (dev_stamp, draws.map_T_odom @ true_base),
+             "map_odom.tum": (odom_stamp, map_odom)}
+    t_last, t_first = loss.last_ns * 1e-9, loss.first_ns * 1e-9
+    drift = nav.odometry_drift(map_odom, odom_T, odom_true, t_last, t_first)
+    initial = None
+    initial_doc = None
+    if options.initial_pose:
+        at = nav.INITIAL_POSE_AT
+        T, cov = nav.initial_pose(draws, planar(*tl.base(np.array([at]))[:3])[0])
+        rel = int(round(at * 1e9))
+        stamp = int(written_ns(np.array([clock.start_ns + clock.offset_ns + drifted_ns(np.array([rel]),
+                                                                                      clock.drift)[0]]))[0])
+        initial = (stamp, clock.start_ns + rel, T, cov)
+        x, y, yaw = nav.planar_of(T)
+        initial_doc = {"topic": nav.INITIAL_POSE_TOPIC, "frame_id": nav.NAV_MAP_FRAME, "stamp": stamp / 1e9,
+                       "stamp_ns": stamp, "x": x, "y": y, "yaw": yaw,
+                       "std": {"x": nav.INITIAL_POSE_STD[0], "y": nav.INITIAL_POSE_STD[1],
+                               "yaw": nav.INITIAL_POSE_STD[2]}}
+    doc = nav.navigation_doc(draws, loss, clock.start_ns, int(dev_stamp[-1]), options.tracking_loss, drift,
+                             initial_doc)
+    return extra, initial, doc
 
 
 # --------------------------------------------------------------------------- the folder's files
@@ -530,14 +640,20 @@ def _supplied_yaml(mount_frame: str, mount_T_device: np.ndarray) -> str:
 
 
 def _write_bag(path: Path, rob: SimRobot, device: list, joints: list, odom_stamp: np.ndarray, odom_T: np.ndarray,
-               odom_log: np.ndarray, floor_log: np.ndarray, floor_coefs: np.ndarray) -> tuple[int, int, int, int]:
-    """The session as rosbag2 MCAP, messages in log-time order."""
+               odom_log: np.ndarray, floor_log: np.ndarray, floor_coefs: np.ndarray,
+               initial: tuple[int, int, np.ndarray, np.ndarray] | None = None) -> tuple[int, int, int, int]:
+    """The session as rosbag2 MCAP, messages in log-time order.
+
+    ``initial`` (navigate): the /initialpose as (stamp ns, log ns, map_T_footprint, covariance in ROS order).
+    """
     topics = rob.config.topics
     records: list[tuple[int, int, int, int]] = []  # (log ns, kind, index, tie-break)
     records += [(r[1], 0, i, 0) for i, r in enumerate(device)]
     records += [(r[1], 1, i, 0) for i, r in enumerate(joints)]
     records += [(int(s), 2, i, 0) for i, s in enumerate(odom_log)]
     records += [(int(s), 3, i, 0) for i, s in enumerate(floor_log)]
+    if initial is not None:
+        records.append((initial[1], 4, 0, 0))
     records.sort()
     odom_t, odom_q = poses.to_tq(odom_T) if len(odom_T) else (np.zeros((0, 3)), np.zeros((0, 4)))
     total = len(records)
@@ -554,8 +670,14 @@ def _write_bag(path: Path, rob: SimRobot, device: list, joints: list, odom_stamp
             elif kind == 2:
                 writer.odometry(topics.odom, odom_stamp[i] / 1e9, ODOM_FRAME, rob.model.footprint_frame,
                                 odom_t[i], odom_q[i], log_time=log_s)
-            else:
+            elif kind == 3:
                 writer.plane(topics.floor, log_s, floor_coefs[i])
+            else:
+                assert initial is not None
+                stamp, _, T, cov = initial
+                t, q = poses.to_tq(T)
+                raw = msgs.encode_pose_with_covariance(stamp / 1e9, nav.NAV_MAP_FRAME, t, q, cov)
+                writer.write_raw(nav.INITIAL_POSE_TOPIC, msgs.POSE_WITH_COVARIANCE, log_s, raw)
             if total > 20_000 and (n + 1) % step == 0:
                 log.info("writing %s: %d%% of %d messages", path.name, 100 * (n + 1) // total, total)
     return len(device), len(joints), len(odom_stamp), len(floor_log)
@@ -593,7 +715,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="replace an existing DIR/session")
     d = SimOptions()
     parser.add_argument("--duration", type=float, metavar="S",
-                        help="session length [s] (drift: 600; swing: 40; others: their choreography, stretched)")
+                        help="session length [s] (drift: 600; navigate: 240; swing: 40; others: their choreography,"
+                             " stretched)")
     parser.add_argument("--device-rate", type=float, default=d.device_rate, metavar="HZ")
     parser.add_argument("--joint-rate", type=float, default=d.joint_rate, metavar="HZ")
     parser.add_argument("--odom-rate", type=float, default=d.odom_rate, metavar="HZ")
@@ -607,7 +730,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--odom-translation-noise", type=float, default=d.odom_translation_noise, metavar="M")
     parser.add_argument("--odom-rotation-noise", type=float, default=d.odom_rotation_noise, metavar="RAD")
     parser.add_argument("--odom-drift", type=float, default=d.odom_drift, metavar="FRACTION",
-                        help="odometry scale error of distance and turning")
+                        help="odometry scale error of distance and turning (default 0.005; navigate: drawn,"
+                             " 0.01-0.02 distance, 0.01-0.03 turning)")
     parser.add_argument("--floor-angle-noise", type=float, default=d.floor_angle_noise, metavar="RAD")
     parser.add_argument("--floor-offset-noise", type=float, default=d.floor_offset_noise, metavar="M")
     parser.add_argument("--lag", type=float, metavar="S", help="joint states lag the joints (swing: 0.15, else 0)")
@@ -620,6 +744,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--yaw-joint", metavar="NAME", help="head joint turning about up (default: found)")
     parser.add_argument("--pitch-joint", metavar="NAME", help="head joint turning about a horizontal axis")
     parser.add_argument("--no-extrinsic-guess", action="store_true", help="leave extrinsic_guess out of config.yaml")
+    parser.add_argument("--tracking-loss", type=float, default=d.tracking_loss, metavar="S",
+                        help="navigate: the device is lost this long halfway, then relocalizes in a new map"
+                             f" (default {d.tracking_loss:g})")
+    parser.add_argument("--no-initial-pose", action="store_true", help="navigate: leave /initialpose out")
 
 
 def options_from_args(args: argparse.Namespace) -> SimOptions:
@@ -648,6 +776,8 @@ def options_from_args(args: argparse.Namespace) -> SimOptions:
         yaw_joint=args.yaw_joint,
         pitch_joint=args.pitch_joint,
         extrinsic_guess=not args.no_extrinsic_guess,
+        tracking_loss=args.tracking_loss,
+        initial_pose=not args.no_initial_pose,
     )
 
 

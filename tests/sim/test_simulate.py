@@ -35,8 +35,10 @@ CONTRACT_TYPES = {
     "/joint_states": "sensor_msgs/msg/JointState",
     "/odom": "nav_msgs/msg/Odometry",
     "/floor": "shape_msgs/msg/Plane",
+    "/initialpose": "geometry_msgs/msg/PoseWithCovarianceStamped",
 }
-SHORT = {"bidir": 12.0, "rover": 15.0, "rover-nofloor": 15.0, "swing": 10.0, "drift": 20.0, "faults": 14.0}
+SHORT = {"bidir": 12.0, "rover": 15.0, "rover-nofloor": 15.0, "swing": 10.0, "drift": 20.0, "faults": 14.0,
+         "navigate": 32.0}
 SEGMENT_KINDS = {"horizontal_rotation", "vertical_rotation", "forward_translation", "still", "mixed"}
 FAULT_KINDS = {
     "nan_pose", "inf_pose", "zero_quaternion", "quaternion_near_unit", "quaternion_far_from_unit",
@@ -107,8 +109,9 @@ def test_every_scenario_writes_contract_topics_and_truth(simulated, bag_messages
         assert reader.message_count == sum(len(v) for v in by_topic.values())
     for topic, msgtype in types.items():
         assert CONTRACT_TYPES[topic] == msgtype
-    assert ("/odom" in types) == (scenario in ("rover", "rover-nofloor", "drift"))
+    assert ("/odom" in types) == (scenario in ("rover", "rover-nofloor", "drift", "navigate"))
     assert ("/floor" in types) == (scenario != "rover-nofloor")
+    assert ("/initialpose" in types) == (scenario == "navigate")
     assert {"/device/pose", "/joint_states"} <= set(types)
     assert {m.header.frame_id for _, m in by_topic["/device/pose"]} == {"map"}
     for _, m in by_topic.get("/odom", []):
@@ -444,6 +447,9 @@ def test_cli_robot_config(tmp_path, tiny_robot_config):
     ("pepper", "bidir", {"joint_noise": -1.0}, InputError, "joint_noise"),
     ("pepper", "bidir", {"lag": math.nan}, InputError, "lag"),
     ("pepper", "bidir", {"yaw_joint": "LShoulderPitch"}, ConfigError, "'LShoulderPitch' is not on the"),
+    ("pepper", "navigate", {"duration": 20.0}, InputError, "at least 30.0 s"),
+    ("pepper", "navigate", {"duration": 30.0, "tracking_loss": 12.0}, InputError, "tracking_loss must be in"),
+    ("pepper", "navigate", {"odom_drift": 0.5}, InputError, "odom_drift"),
 ])
 def test_bad_requests_are_named(tmp_path, robot, scenario, options, error, match):
     with pytest.raises(error, match=match):
