@@ -104,6 +104,7 @@ SAME_MAP_DISTANCE = 0.05  # m: ... unless this close (model slack)
 SAME_MAP_ANGLE = 0.02  # rad
 LOST_WALL = 1.0  # s without a device pose by the wall clock (robot clock silent too): tracking lost
 DEFER_LIMIT = 0.5  # s of robot time a map -> odom may wait for odometry covering its stamp
+RESTART_ODOM_SLACK = 0.1  # s: after a restart, odometry from this soon after a footprint tells where the robot went
 ROS_PLANAR = (0, 1, 5)  # x, y, yaw in a ROS covariance
 
 
@@ -387,6 +388,30 @@ class Segment:
 
 
 @dataclass
+class OdomSpan:
+    """The odometry a factor's ``delta`` is made of: ``between(o0, o1)``, robot stamps u0, u1.
+
+    An end whose odometry had not come yet (the footprint came first) holds the latest odometry instead
+    and is not ``settled``: it is taken again once odometry covers it (``NavFrame.on_odom``).
+    """
+
+    u0: float
+    o0: Planar
+    final0: bool
+    u1: float
+    o1: Planar
+    final1: bool
+
+    @property
+    def settled(self) -> bool:
+        return self.final0 and self.final1
+
+    @property
+    def delta(self) -> Planar:
+        return between(self.o0, self.o1)
+
+
+@dataclass
 class Anchor:
     """``P_s * f(F) * delta = T`` (a prior on P_s): the footprint ``F`` (device map), carried by ``delta``, is at ``T``.
 
@@ -400,6 +425,7 @@ class Anchor:
     T: Planar
     cov: np.ndarray
     kind: str
+    span: OdomSpan | None = None  # the odometry delta is made of (None: identity, or not from odometry)
 
 
 @dataclass
@@ -412,6 +438,7 @@ class Link:
     F_b: np.ndarray
     delta: Planar
     cov: np.ndarray
+    span: OdomSpan | None = None
 
 
 def _key(segment: int) -> int:
@@ -467,19 +494,24 @@ class NavGraph:
         noise = gtsam.noiseModel.Gaussian.Covariance(spd(C))
         return gtsam.PriorFactorPose2(_key(a.segment), pose2(P), noise), P
 
-    def _factor_link(self, link: Link) -> tuple[gtsam.NonlinearFactor, Planar, Planar]:
+    def _link_measurement(self, link: Link) -> Planar:
+        """``P_a^-1 P_b`` as the link says (the current levelling)."""
         fa = self.segments[link.a].leveled(link.F_a)
         fb = self.segments[link.b].leveled(link.F_b)
-        meas = compose(compose(fa, link.delta), inverse(fb))  # P_a^-1 P_b
-        T_b = compose(fb, IDENTITY)
-        Ad = pose2(fb).AdjointMap()  # P_b = T_b * f_b^-1: T_b * Exp(xi) * f_b^-1 = P_b * Exp(Ad(f_b) xi)
-        # The covariance is in map axes at the end; T_b's heading there is P_b's plus f_b's, which
-        # only the solve knows: take the end's heading from the prediction (P_a known) when it is.
-        Pa = self.segments[link.a].P
-        heading = compose(compose(Pa, fa), link.delta)[2] if Pa is not None else T_b[2]
-        C = Ad @ body_covariance((0.0, 0.0, heading), link.cov) @ Ad.T
+        return compose(compose(fa, link.delta), inverse(fb))
+
+    def _factor_link(self, link: Link, P_a: Planar) -> gtsam.NonlinearFactor:
+        """The link as a BetweenFactorPose2; ``P_a``: the first end's pose (its heading turns the covariance)."""
+        fa = self.segments[link.a].leveled(link.F_a)
+        fb = self.segments[link.b].leveled(link.F_b)
+        meas = self._link_measurement(link)
+        # cov is in map axes at the end T_b = P_a f_a delta; P_b = T_b f_b^-1, so
+        # T_b Exp(xi) f_b^-1 = P_b Exp(Ad(f_b) xi).
+        T_b = compose(compose(P_a, fa), link.delta)
+        Ad = pose2(fb).AdjointMap()
+        C = Ad @ body_covariance(T_b, link.cov) @ Ad.T
         noise = gtsam.noiseModel.Gaussian.Covariance(spd(C))
-        return gtsam.BetweenFactorPose2(_key(link.a), _key(link.b), pose2(meas), noise), fa, meas
+        return gtsam.BetweenFactorPose2(_key(link.a), _key(link.b), pose2(meas), noise)
 
     def solve(self) -> bool:
         """Solve every segment that an anchor reaches; False (counted, estimates kept) on failure."""
@@ -487,34 +519,29 @@ class NavGraph:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         guesses: dict[int, Planar] = {}
-        reached: set[int] = set()
         for a in self.anchors:
             if a.segment not in self.segments or self.segments[a.segment].L is None:
                 continue
             f, P = self._factor_anchor(a)
             graph.add(f)
             guesses.setdefault(a.segment, self.segments[a.segment].P or P)
-            reached |= self.component(a.segment)
-        for link in self.links:
-            if link.a not in reached or link.b not in reached:
-                continue
-            if self.segments[link.a].L is None or self.segments[link.b].L is None:
-                continue
-            f, _, meas = self._factor_link(link)
-            graph.add(f)
-            if link.a in guesses and link.b not in guesses:
-                guesses[link.b] = self.segments[link.b].P or compose(guesses[link.a], meas)
-        # Links may be listed before the link that reaches their first end: propagate guesses.
-        for _ in range(len(self.links)):
-            for link in self.links:
-                if link.a in guesses and link.b not in guesses and link.b in reached:
-                    fa = self.segments[link.a].leveled(link.F_a)
-                    fb = self.segments[link.b].leveled(link.F_b)
-                    guesses[link.b] = compose(guesses[link.a], compose(compose(fa, link.delta), inverse(fb)))
-                elif link.b in guesses and link.a not in guesses and link.a in reached:
-                    fa = self.segments[link.a].leveled(link.F_a)
-                    fb = self.segments[link.b].leveled(link.F_b)
-                    guesses[link.a] = compose(guesses[link.b], inverse(compose(compose(fa, link.delta), inverse(fb))))
+        links = [link for link in self.links
+                 if self.segments[link.a].L is not None and self.segments[link.b].L is not None]
+        for _ in range(len(links)):  # guesses along the links, in any order
+            grown = False
+            for link in links:
+                if link.a in guesses and link.b not in guesses:
+                    guesses[link.b] = self.segments[link.b].P or compose(guesses[link.a], self._link_measurement(link))
+                    grown = True
+                elif link.b in guesses and link.a not in guesses:
+                    guesses[link.a] = self.segments[link.a].P or compose(guesses[link.b],
+                                                                         inverse(self._link_measurement(link)))
+                    grown = True
+            if not grown:
+                break
+        for link in links:
+            if link.a in guesses and link.b in guesses:
+                graph.add(self._factor_link(link, guesses[link.a]))
         if not guesses:
             return False
         for sid, P in guesses.items():
@@ -594,7 +621,9 @@ class NavFrame:
         self.robot_latest: float | None = None
         self._last: _Footprint | None = None
         self._history: collections.deque[_Footprint] = collections.deque()
-        self._drift: OdomDrift | None = None
+        self._drift: OdomDrift | None = None  # odometry since the last footprint
+        self._drift_provisional = False  # its start is not interpolated at the footprint yet
+        self._unsettled = False  # some factor waits for odometry at one of its ends
         self._restored_last: _Footprint | None = None  # a saved last footprint, until the first one after a restart
         self._restored_odom: Planar | None = None  # odometry at it
         self.lost = False
@@ -633,9 +662,18 @@ class NavFrame:
         while len(buf) > 2 and buf[0][0] < u - ODOM_BUFFER:
             buf.popleft()
         self._odom_seen = True
+        update = None
+        if self._unsettled and self._settle():
+            self._unsettled = any(f.span is not None and not f.span.settled
+                                  for f in [*self.graph.anchors, *self.graph.links])
+            if self.graph.solve() and not self.lost:
+                update = self._reanchored()
         if self._drift is not None and self._last is not None and u > self._last.u:
-            self._drift.extend(o)
-        return self._merge(self._release_deferred(), self.on_robot_time(u))
+            if self._drift_provisional:
+                self._rebase_drift(self._last.u)  # now odometry brackets the footprint's stamp
+            else:
+                self._drift.extend(o)
+        return self._merge(self._merge(update, self._release_deferred()), self.on_robot_time(u))
 
     def odom_at(self, u: float) -> tuple[Planar, bool]:
         """Odometry (planar) at robot time ``u``, interpolated; (nearest held, False) outside the buffer."""
@@ -652,6 +690,30 @@ class NavFrame:
                 t1, o1 = buf[i]
                 return interpolate(o0, o1, (u - t0) / (t1 - t0)), True
         return buf[-1][1], False
+
+    def _span(self, u0: float, u1: float, o0: Planar | None = None) -> OdomSpan:
+        """The odometry between robot times u0 and u1 (``o0``: the start's, given)."""
+        latest = self._odom[-1][0] if self._odom else -math.inf
+        a = self.odom_at(u0)[0] if o0 is None else o0
+        return OdomSpan(u0, a, o0 is not None or latest >= u0 or not self._odom_seen, u1, self.odom_at(u1)[0],
+                        latest >= u1 or not self._odom_seen)
+
+    def _settle(self) -> bool:
+        """Take the odometry again at the ends of factors that came before it; True when a factor changed."""
+        latest = self._odom[-1][0]
+        changed = False
+        for factor in [*self.graph.anchors, *self.graph.links]:
+            span = factor.span
+            if span is None or span.settled:
+                continue
+            if not span.final0 and latest >= span.u0:
+                span.o0, span.final0 = self.odom_at(span.u0)[0], True
+            if not span.final1 and latest >= span.u1:
+                span.o1, span.final1 = self.odom_at(span.u1)[0], True
+            if span.settled:
+                factor.delta = span.delta
+                changed = True
+        return changed
 
     def on_robot_time(self, stamp: float) -> NavUpdate | None:
         """The robot's clock reached ``stamp``: tracking is lost once it runs ``max_gap`` past the last footprint."""
@@ -768,10 +830,11 @@ class NavFrame:
         The link's noise: the odometry's drift over the stretch and both footprints' own noise, in map axes at
         the end (``last``'s segment's own uncertainty is the graph's).
         """
-        o_now, _ = self.odom_at(u)
-        start = o_last if o_last is not None else self.odom_at(last.u)[0]
-        motion, C_motion = OdomDrift(start, *self._drift_args).at(o_now) if last is not self._last or \
-            self._drift is None else self._drift.at(o_now)
+        span = self._span(last.u, u, o_last)
+        if last is self._last and self._drift is not None and not self._drift_provisional:
+            motion, C_motion = self._drift.at(span.o1)
+        else:
+            motion, C_motion = OdomDrift(span.o0, *self._drift_args).at(span.o1)
         predicted = compose(last.T, motion)
         R = _rot3(last.T[2])
         C = R @ C_motion @ R.T
@@ -786,7 +849,8 @@ class NavFrame:
         A = np.zeros((3, 6))
         A[0, :3], A[1, :3], A[2, 3:] = R_nd[0], R_nd[1], R_nd[2]
         C = C + A @ C_dev @ A.T
-        self.graph.links.append(Link(last.segment, last.F, seg.id, F, motion, spd(C)))
+        self.graph.links.append(Link(last.segment, last.F, seg.id, F, motion, spd(C), span))
+        self._unsettled |= not span.settled
         seg.anchored_by = "continuity"
 
     def on_footprint(self, answer: FootprintEstimate, event: str) -> NavUpdate:
@@ -826,15 +890,7 @@ class NavFrame:
         self._history.append(fp)
         while self._history and self._history[0].u < u - FOOTPRINT_HISTORY:
             self._history.popleft()
-        o_now, _ = self.odom_at(u)
-        self._drift = OdomDrift(o_now, *self._drift_args)
-        later = []
-        for t, o in reversed(self._odom):  # odometry here already beyond the footprint's stamp
-            if t <= u:
-                break
-            later.append(o)
-        for o in reversed(later):
-            self._drift.extend(o)
+        self._rebase_drift(u)
         if self.lost:
             log.info("navigation: tracking back after %.3f s", u - (self._lost_since or u))
         self.lost = False
@@ -846,19 +902,35 @@ class NavFrame:
         return NavUpdate(pose=pose, transforms=transforms, resend=resend,
                          map_segment=sid if changed else None, floors=held)
 
+    def _rebase_drift(self, u: float) -> None:
+        """The odometry drift starts over at the footprint of robot time ``u`` (again once odometry covers it)."""
+        o_now, _ = self.odom_at(u)
+        self._drift = OdomDrift(o_now, *self._drift_args)
+        later = []
+        for t, o in reversed(self._odom):  # odometry here already beyond the footprint's stamp
+            if t <= u:
+                break
+            later.append(o)
+        for o in reversed(later):
+            self._drift.extend(o)
+        self._drift_provisional = not later  # no odometry after u yet: its start is the latest held, not at u
+
     def _choose_segment(self, F: np.ndarray, C_dev: np.ndarray, u: float,
                         event: str) -> tuple[int, bool, tuple[_Footprint, Planar | None] | None]:
         """The map segment of a footprint: (id, changed, (the footprint to link from, its odometry) for a new map)."""
         last = self._last
-        if last is None and self._restored_last is not None:
-            # The first footprint after a restart: the map saved, if odometry says so.
+        if self._restored_last is not None:
+            # The first footprints after a restart: the map saved, if odometry says so (until odometry
+            # has come, provisionally: the device does not change its map because the daemon restarted).
             restored, o_last = self._restored_last, self._restored_odom
-            self._restored_last = self._restored_odom = None
             seg = self.graph.segment(restored.segment)
+            if o_last is not None and not (self._odom and self._odom[0][0] <= u + RESTART_ODOM_SLACK):
+                return seg.id, last is None, None
+            self._restored_last = self._restored_odom = None
             predicted, C_pred = self._prediction(restored, u, o_last)
             same, d2 = self.same_map(seg, F, C_dev, predicted, C_pred)
             if same:
-                return seg.id, True, None
+                return seg.id, last is None, None
             log.warning("navigation: the device's map is not the one saved (Mahalanobis %.1f from the saved pose "
                         "carried by odometry): a new map segment, anchored by continuity", d2)
             return self._new_segment().id, True, (restored, o_last)
@@ -887,12 +959,12 @@ class NavFrame:
         self._pending_initial = None
         if pending is not None:
             T_ip, C_ip, u_ip = pending
-            o_fp, _ = self.odom_at(u)
-            o_ip, _ = self.odom_at(u_ip)
-            drift = OdomDrift(o_fp, *self._drift_args)
-            motion, C_motion = drift.at(o_ip) if u_ip != u else (IDENTITY, np.zeros((3, 3)))
+            span = self._span(u, u_ip)
+            motion, C_motion = OdomDrift(span.o0, *self._drift_args).at(span.o1)
             R = _rot3(T_ip[2])
-            self.graph.replace_anchors(Anchor(seg.id, F, motion, T_ip, spd(C_ip + R @ C_motion @ R.T), "initialpose"))
+            self.graph.replace_anchors(Anchor(seg.id, F, motion, T_ip, spd(C_ip + R @ C_motion @ R.T), "initialpose",
+                                              span))
+            self._unsettled |= not span.settled
             seg.anchored_by = self.anchor = "initialpose"
         else:
             cov = np.diag([DEFINITION_SIGMA**2] * 3)
@@ -1003,7 +1075,8 @@ class NavFrame:
         C_ip = spd(np.array([[cov[a, b] for b in ROS_PLANAR] for a in ROS_PLANAR]), MIN_VARIANCE)
         u_ip = float(pose.stamp) if pose.stamp > 0 else (self.robot_latest or 0.0)
         self.initial_poses += 1
-        if self._odom_seen and self._odom and not (self._odom[0][0] <= u_ip <= self._odom[-1][0]):
+        if self._odom_seen and self._odom and not (
+                self._odom[0][0] <= u_ip <= self._odom[-1][0] + self.max_gap):
             notes.append((Reason.OUTSIDE_ODOMETRY_SPAN,
                           f"stamp {u_ip:.3f} s, odometry held for [{self._odom[0][0]:.3f}, {self._odom[-1][0]:.3f}] s: "
                           "the nearest taken"))
@@ -1018,12 +1091,12 @@ class NavFrame:
         else:
             ref = min(self._history, key=lambda fp: abs(fp.u - u_ip), default=ref)
         seg = self.graph.segment(ref.segment)
-        o_ref, _ = self.odom_at(ref.u)
-        o_ip, _ = self.odom_at(u_ip)
-        drift = OdomDrift(o_ref, *self._drift_args)
-        motion, C_motion = drift.at(o_ip)
+        span = self._span(ref.u, u_ip)
+        motion, C_motion = OdomDrift(span.o0, *self._drift_args).at(span.o1)
         R = _rot3(T_ip[2])
-        self.graph.replace_anchors(Anchor(seg.id, ref.F, motion, T_ip, spd(C_ip + R @ C_motion @ R.T), "initialpose"))
+        self.graph.replace_anchors(Anchor(seg.id, ref.F, motion, T_ip, spd(C_ip + R @ C_motion @ R.T), "initialpose",
+                                          span))
+        self._unsettled |= not span.settled
         for sid in self.graph.component(seg.id):
             self.graph.segments[sid].anchored_by = "initialpose" if sid == seg.id else "continuity"
         self.anchor = "initialpose"
@@ -1234,6 +1307,6 @@ class NavFrame:
 
 
 __all__ = [
-    "Anchor", "IDENTITY", "Link", "NavFrame", "NavGraph", "OdomDrift", "PlaneMean", "Segment", "between", "carried",
-    "compose", "footprint_plane", "interpolate", "inverse", "level_transform", "lift", "planar", "wrap",
+    "Anchor", "IDENTITY", "Link", "NavFrame", "NavGraph", "OdomDrift", "OdomSpan", "PlaneMean", "Segment", "between",
+    "carried", "compose", "footprint_plane", "interpolate", "inverse", "level_transform", "lift", "planar", "wrap",
 ]

@@ -20,8 +20,10 @@ and ``<prefix>/tf``. The localizer runs on the worker after the estimator; a
 thread of its own re-sends the latest ``map -> odom`` at ``nav.tf_rate`` Hz,
 stamped the robot's latest time (its newest odometry or joint-state stamp)
 plus ``nav.transform_tolerance`` (a re-send whose stamp would not be newer is
-skipped: tf2 drops repeated stamps): it reads two values the worker sets and
-never waits for the worker.
+skipped: tf2 drops repeated stamps), and at once when the robot's clock comes
+within half the tolerance of the newest stamp sent (odometry in a burst): it reads the transform the worker last
+computed and the newest robot stamp the Zenoh callbacks saw, and never waits
+for the worker (a busy worker delays the transform's value, never its stamp).
 
 Log: every rejection and note is logged too, the first of each key and
 reason with its detail, then a count at most every ``wire.status.LOG_PERIOD``
@@ -68,7 +70,7 @@ from estimator.core.plain import to_plain
 from estimator.core.samples import InputReport
 from estimator.io import messages as msgs
 from estimator.wire import zenoh_io as zio
-from estimator.wire.inputs import InputDecoder, StreamClocks, one_line
+from estimator.wire.inputs import CLOCK_RESET, InputDecoder, StreamClocks, one_line
 from estimator.wire.state import (
     StateFileError,
     default_state_file,
@@ -131,6 +133,7 @@ class Daemon:
         self.state_errors = 0
         self.restored = False
         self._pending_state: dict[str, Any] | None = None
+        self._pending_nav: dict[str, Any] | None = None
         self._busy_since: float | None = None
         self._stop_worker = threading.Event()
         self._worker: threading.Thread | None = None
@@ -150,16 +153,19 @@ class Daemon:
         self.footprint_pub: Any = None
         self.calibration_pub: zio.LatchedPublisher | None = None
         self.status_pub: Any = None
-        # The navigation map's outputs. The re-send thread reads _resend and _robot_latest (each
-        # replaced in one assignment by the worker) and nothing else of the worker's.
+        # The navigation map's outputs. The re-send thread reads _resend (replaced in one assignment
+        # by the worker) and _robot_latest (set by the odometry and joint callbacks), nothing else.
         self.tf_pub: Any = None
         self.pose_pub: zio.LatchedPublisher | None = None
         self.input_keys = zio.INPUT_KEYS + (zio.NAV_INPUT_KEYS if nav is not None else ())
         self._resend: NavTransform | None = None
         self._robot_latest: float | None = None
+        self._robot_lock = threading.Lock()  # two Zenoh callback threads set _robot_latest
         self._last_tf_stamp = -math.inf  # the newest stamp on <prefix>/tf (re-sends are never older)
         self._tf_lock = threading.Lock()  # orders the worker's and the re-send thread's TF puts
         self._stop_tf = threading.Event()
+        self._tf_wake = threading.Event()  # set by the callbacks when a re-send is due before its period
+        self._tf_ahead = 0.5 * float(config.nav.transform_tolerance)  # s: how close the robot may come to it
         self._tf_thread: threading.Thread | None = None
         self.tf_skipped = 0  # re-sends skipped: the robot's clock had not moved on
 
@@ -204,6 +210,7 @@ class Daemon:
     def stop_worker(self, timeout: float = 5.0) -> bool:
         """Stop the worker (and the TF re-send thread); True when it has ended (the estimator is then free to call)."""
         self._stop_tf.set()
+        self._tf_wake.set()
         if self._tf_thread is not None:
             self._tf_thread.join(timeout)
             self._tf_thread = None
@@ -233,6 +240,8 @@ class Daemon:
         return on_sample
 
     def _accept(self, kind: str, value: Any, report: InputReport, t_recv: float) -> None:
+        if self.nav is not None and value is not None and kind in (zio.ODOM, zio.JOINT_STATES):
+            self._robot_time(float(value.stamp))  # here, not on the worker: re-sends never lag a busy worker
         queued = False
         if value is not None:
             try:
@@ -296,10 +305,10 @@ class Daemon:
                 if now >= next_state and self.state_file is not None:
                     state = self._call("state", self.estimator.state)
                     if isinstance(state, dict):
-                        if self.nav is not None:
-                            state = {"estimator": state, "nav": self._nav_call("state", self.nav.state)}
+                        nav_state = self._nav_call("state", self.nav.state) if self.nav is not None else None
                         with self._lock:
                             self._pending_state = state
+                            self._pending_nav = nav_state if isinstance(nav_state, dict) else None
                     next_state = now + period.state_period
             except Exception:  # noqa: BLE001 - keep working whatever happens
                 log.exception("daemon worker: unexpected error")
@@ -330,14 +339,12 @@ class Daemon:
         elif kind == zio.JOINT_STATES:
             self._call("on_joints", est.on_joints, JointSample(v.stamp, v.names, v.positions, event))
             if nav is not None:
-                self._robot_time(v.stamp, event)
                 self._publish_nav(self._nav_call("on_robot_time", nav.on_robot_time, v.stamp))
         elif kind == zio.ODOM:
             odom = OdomSample(v.stamp, v.frame_id, v.child_frame_id, poses.matrix_from_tq(v.translation, v.quat_xyzw),
                               event)
             self._call("on_odom", est.on_odom, odom)
             if nav is not None:
-                self._robot_time(v.stamp, event)
                 self._publish_nav(self._nav_call("on_odom", nav.on_odom, odom))
         elif kind == zio.FLOOR:
             floor = FloorSample(time.time(), v.coef)
@@ -361,14 +368,21 @@ class Daemon:
         """A localizer call, guarded like an estimator call (counted under ``nav.<name>``)."""
         return self._call(f"nav.{name}", fn, *args)
 
-    def _robot_time(self, stamp: float, event: str) -> None:
-        """The robot's latest time (odometry and joint stamps); a clock reset starts it over."""
-        latest = self._robot_latest
-        if latest is None or stamp > latest or event == Event.CLOCK_RESET:
-            self._robot_latest = float(stamp)
-            if event == Event.CLOCK_RESET:
+    def _robot_time(self, stamp: float) -> None:
+        """The robot's latest time: its newest odometry or joint-state stamp as it arrives (Zenoh threads).
+
+        A stamp more than ``wire.inputs.CLOCK_RESET`` s back is a robot clock that restarted: it starts over.
+        """
+        with self._robot_lock:
+            latest = self._robot_latest
+            if latest is None or stamp > latest:
+                self._robot_latest = stamp
+            elif stamp < latest - CLOCK_RESET:
+                self._robot_latest = stamp
                 with self._tf_lock:
                     self._last_tf_stamp = -math.inf
+        if stamp + self._tf_ahead > self._last_tf_stamp and self._resend is not None:
+            self._tf_wake.set()  # the robot's clock closes in on the newest map -> odom: re-send now
 
     def _publish_nav(self, update: NavUpdate | None) -> None:
         """Publish what a localizer call asked for: ``/pose``, ``/tf``; tell the estimator of a new map."""
@@ -424,7 +438,10 @@ class Daemon:
             if delay < -period:  # fell behind (a stalled process): no burst of re-sends
                 next_t = time.monotonic() + period
                 delay = period
-            if self._stop_tf.wait(max(delay, 0.0)):
+            if self._tf_wake.wait(max(delay, 0.0)):
+                self._tf_wake.clear()
+                next_t = time.monotonic()  # the period runs from this re-send
+            if self._stop_tf.is_set():
                 break
             resend, latest = self._resend, self._robot_latest
             if resend is None or latest is None:
@@ -548,18 +565,20 @@ class Daemon:
         self.status_pub.put(json.dumps(status, separators=(",", ":")).encode())
         return status
 
-    def take_pending_state(self) -> dict[str, Any] | None:
-        """The worker's latest ``state()`` snapshot not yet written, if any."""
+    def take_pending_state(self) -> tuple[dict[str, Any], dict[str, Any] | None] | None:
+        """The worker's latest (estimator ``state()``, navigation map ``state()``) not yet written, if any."""
         with self._lock:
             state, self._pending_state = self._pending_state, None
-        return state
+            nav, self._pending_nav = self._pending_nav, None
+        return None if state is None else (state, nav)
 
-    def save_state(self, state: dict[str, Any]) -> bool:
+    def save_state(self, state: dict[str, Any], nav: dict[str, Any] | None = None) -> bool:
         """Write the state file atomically (``wire.state``); False (logged, counted) on failure."""
         if self.state_file is None:
             return False
         try:
-            write_state(self.state_file, state, prefix=self.keys.prefix, estimator=type(self.estimator).__name__)
+            write_state(self.state_file, state, prefix=self.keys.prefix, estimator=type(self.estimator).__name__,
+                        nav=nav)
         except StateFileError as exc:
             self.state_errors += 1
             log.error("state file %s: cannot write: %s", self.state_file, exc)
@@ -583,9 +602,7 @@ class Daemon:
             log.error("state file %s unreadable (%s): moved to %s, starting fresh", path, exc, aside)
             return False
         state = doc["state"]
-        nav_state = None
-        if isinstance(state.get("estimator"), dict) and "nav" in state:  # saved with a navigation map
-            state, nav_state = state["estimator"], state.get("nav")
+        nav_state = doc.get("nav")
         if self.nav is not None and isinstance(nav_state, dict):
             try:
                 self.nav.restore(nav_state)
@@ -684,7 +701,7 @@ def _serve(config: Config, estimator: Estimator, keys: zio.Keys, path: Path | No
             daemon.watch_worker()
             pending = daemon.take_pending_state()
             if pending is not None:
-                daemon.save_state(pending)
+                daemon.save_state(*pending)
             if time.monotonic() >= next_status:
                 try:
                     daemon.publish_status()
@@ -698,9 +715,8 @@ def _serve(config: Config, estimator: Estimator, keys: zio.Keys, path: Path | No
         if daemon.stop_worker():
             state = daemon._call("state", estimator.state)
             if isinstance(state, dict):
-                if nav is not None:
-                    state = {"estimator": state, "nav": daemon._call("nav.state", nav.state)}
-                daemon.save_state(state)
+                nav_state = daemon._nav_call("state", nav.state) if nav is not None else None
+                daemon.save_state(state, nav_state if isinstance(nav_state, dict) else None)
         else:
             log.error("daemon worker did not stop in time: the state file keeps its last save")
         try:

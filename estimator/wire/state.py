@@ -2,7 +2,9 @@
 
 The file is YAML: ``slamcal_daemon_state`` (``STATE_FORMAT``), ``saved_at``
 [s since the epoch], ``prefix``, ``estimator`` (its class name) and
-``state`` (the estimator's ``state()``, as plain data). The daemon writes it
+``state`` (the estimator's ``state()``, as plain data) and, with a navigation
+map, ``nav`` (its ``state()``: each map segment's ``T_map_devicemap`` and what
+it is made of, the last footprint, the frames). The daemon writes it
 every ``daemon.state_period`` seconds and at SIGTERM/SIGINT, through
 ``core.files.atomic_write_text``: to a temporary file beside it
 (``.<name>.*.tmp``), fsynced and renamed over the old one, so it is always
@@ -45,7 +47,8 @@ def default_state_file(config: Config, prefix: str) -> Path:
     return Path(f"{prefix.replace('/', '_')}.state.yaml")
 
 
-def write_state(path: Path, state: dict[str, Any], *, prefix: str, estimator: str) -> None:
+def write_state(path: Path, state: dict[str, Any], *, prefix: str, estimator: str,
+                nav: dict[str, Any] | None = None) -> None:
     """Write the state file atomically (fsynced, renamed over the old one).
 
     Args:
@@ -53,6 +56,7 @@ def write_state(path: Path, state: dict[str, Any], *, prefix: str, estimator: st
         state: the estimator's ``state()``.
         prefix: the daemon's key prefix.
         estimator: the estimator's class name.
+        nav: the navigation map's ``state()`` (each map segment's ``T_map_devicemap``), or None.
 
     Raises:
         StateFileError: the file cannot be written (the old one is untouched).
@@ -64,6 +68,8 @@ def write_state(path: Path, state: dict[str, Any], *, prefix: str, estimator: st
         "estimator": estimator,
         "state": to_plain(state, nonfinite_as_none=True),
     }
+    if nav is not None:
+        doc["nav"] = to_plain(nav, nonfinite_as_none=True)
     try:
         atomic_write_text(path, yaml.safe_dump(doc, sort_keys=False))
     except (OSError, yaml.YAMLError) as exc:
