@@ -4,8 +4,9 @@ The robot tours a building (``estimator.sim.scenarios``) in the navigation
 map ``map`` (REP-105: z up, the floor at z = 0); its wheel odometry drifts
 (distance scale off by 1-2 %, turning by 1-3 %, each sign and size drawn
 from the seed). The device works in maps of its own, each y-up with an
-arbitrary origin and heading: halfway it loses tracking (no device pose, no
-floor) and comes back in a new map. ``NavDraws`` holds what the seed draws,
+arbitrary origin and heading: about halfway (centred on the leg driven
+then) it loses tracking (no device pose, no floor) and comes back in a new
+map. ``NavDraws`` holds what the seed draws,
 ``TrackingLoss`` where the loss falls on the device grid; the functions
 give each device stamp and each floor message its map segment, move poses
 into the map current at their time, and compute the truths written beside
@@ -111,18 +112,32 @@ class TrackingLoss:
         return (rel_ns > self.last_ns) & (rel_ns < self.first_ns)
 
 
-def tracking_loss(dev_rel: np.ndarray, t_end: float, seconds: float) -> TrackingLoss:
-    """The loss: from the device stamp nearest halfway, ``seconds`` long (to the first stamp that far on).
+def loss_start(drives: list[tuple[float, float, float, float]], t_end: float, seconds: float) -> float:
+    """When the loss begins by default [s from the start]: centred on the leg whose middle is nearest halfway.
+
+    While the base drives straight, so that the odometry carries the robot
+    through the loss (a loss in a turn costs the turning scale's error instead).
+    """
+    if not drives:
+        return t_end / 2 - seconds / 2
+    middle = min(((a + b) / 2 for a, b, _, _ in drives), key=lambda m: abs(m - t_end / 2))
+    return middle - seconds / 2
+
+
+def tracking_loss(dev_rel: np.ndarray, t_end: float, seconds: float, at: float) -> TrackingLoss:
+    """The loss: from the device stamp nearest ``at`` [s], ``seconds`` long (to the first stamp that far on).
 
     Raises:
-        InputError: the loss does not leave 5 s of tracking before and after it.
+        InputError: the loss is not within the session with 5 s of tracking before and after it.
     """
-    if not (math.isfinite(seconds) and 0.0 < seconds <= t_end / 2 - 5.0):
-        raise InputError(f"simulate: tracking_loss must be in (0, duration / 2 - 5] = (0, {t_end / 2 - 5.0:.1f}] s "
-                         f"for a {t_end:.1f} s navigate session, got {seconds}")
+    if not (math.isfinite(seconds) and seconds > 0.0):
+        raise InputError(f"simulate: tracking_loss must be a positive number of seconds, got {seconds}")
+    if not (math.isfinite(at) and at >= 5.0 and at + seconds <= t_end - 5.0):
+        raise InputError(f"simulate: tracking_loss {seconds:g} s from {at:.1f} s leaves less than 5 s of tracking "
+                         f"before or after it in a {t_end:.1f} s session (tracking_loss_at, tracking_loss)")
     dev_rel = np.asarray(dev_rel, dtype=np.int64)
-    last = int(dev_rel[np.argmin(np.abs(dev_rel - round(t_end / 2 * 1e9)))])
-    first = int(dev_rel[np.searchsorted(dev_rel, last + round(seconds * 1e9))])
+    last = int(dev_rel[np.argmin(np.abs(dev_rel - round(at * 1e9)))])
+    first = int(dev_rel[min(np.searchsorted(dev_rel, last + round(seconds * 1e9)), len(dev_rel) - 1)])
     return TrackingLoss(last, first)
 
 
@@ -195,4 +210,5 @@ def navigation_doc(draws: NavDraws, loss: TrackingLoss, start_ns: int, end_ns: i
 
 
 __all__ = ["INITIAL_POSE_TOPIC", "NAV_MAP_FRAME", "NavDraws", "TrackingLoss", "draw_navigation", "initial_pose",
-           "into_device_maps", "map_odom_truth", "navigation_doc", "odometry_drift", "planar_of", "tracking_loss"]
+           "into_device_maps", "loss_start", "map_odom_truth", "navigation_doc", "odometry_drift", "planar_of",
+           "tracking_loss"]

@@ -53,11 +53,13 @@ class SimOptions:
     yaw_joint: str | None = None  # the head joint turning about up; None: found in the URDF
     pitch_joint: str | None = None  # the head joint turning about a horizontal axis; None: found
     extrinsic_guess: bool = True  # write the nominal mounting as extrinsic_guess in config.yaml
-    tracking_loss: float = 8.0  # s (navigate): the device is lost this long halfway, then relocalizes in a new map
+    tracking_loss: float = 8.0  # s (navigate): the device is lost this long, then relocalizes in a new map
+    tracking_loss_at: float | None = None  # s after the start (navigate) the loss begins; None: centred on the
+    #   leg of the tour whose middle is nearest halfway
     initial_pose: bool = True  # (navigate) write /initialpose: the true footprint in map early in the session
 
     # Fields only navigate uses: left out of other scenarios' truth/scenario.yaml.
-    NAVIGATE_ONLY = ("tracking_loss", "initial_pose")
+    NAVIGATE_ONLY = ("tracking_loss", "tracking_loss_at", "initial_pose")
 
     def resolved_odom_drift(self) -> float:
         """``odom_drift``, None resolved to 0.005 (navigate draws its own when None)."""

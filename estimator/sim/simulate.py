@@ -36,10 +36,10 @@ turning about up, and the one turning about a horizontal axis):
     navigate       the base tours a building (legs of 8 and 5 m round a block of corridors at
                    0.4 m/s, a stop, a pitch sweep and a left turn at each corner) while the
                    head scans; the odometry drifts (distance scale 1-2 % off, turning 1-3 %);
-                   halfway the device loses tracking for 8 s (no device pose, no floor) and
-                   relocalizes in a new device map (y-up, another origin and heading; the
-                   floor comes in the map current at its time); /initialpose, the true
-                   footprint in the navigation map 1 s in (240 s)
+                   about halfway, centred on the leg then driven, the device loses tracking for
+                   8 s (no device pose, no floor) and relocalizes in a new device map (y-up,
+                   another origin and heading; the floor comes in the map current at its
+                   time); /initialpose, the true footprint in the navigation map 1 s in (240 s)
 
 ``duration`` sets the length of swing, drift and navigate (navigate: as many
 legs of the tour as fit), and stretches or squeezes the fixed choreographies
@@ -69,7 +69,8 @@ message to make log order differ from stamp order.
 The pieces: ``estimator.sim.scenarios`` (the choreographies),
 ``estimator.sim.robots`` (the robot models and what is found in a URDF),
 ``estimator.sim.sampling`` (``SimOptions``, stamps, clocks, noise), ``estimator.sim.faults``
-(the faults scenario's bad input); this module draws the truth, makes the
+(the faults scenario's bad input), ``estimator.sim.navigate`` (the navigate scenario's maps,
+tracking loss and truth); this module draws the truth, makes the
 streams, writes the folder, and is the command.
 """
 
@@ -522,8 +523,11 @@ def write_session(robot: str, scenario: str, seed: int, out: str | Path, options
     dev_stamp = clock.start_ns + dev_rel
     loss = None
     if nav_draws is not None:
-        # Halfway the device is lost, then relocalizes in its second map.
-        loss = nav.tracking_loss(dev_rel, t_end, options.tracking_loss)
+        # About halfway the device is lost, then relocalizes in its second map.
+        at = options.tracking_loss_at
+        if at is None:
+            at = nav.loss_start(tl.drives, t_end, options.tracking_loss)
+        loss = nav.tracking_loss(dev_rel, t_end, options.tracking_loss, at)
         segment = loss.segment(dev_rel)
         map_T_footprint = nav.into_device_maps(map_T_footprint, segment, nav_draws)
         map_T_device = nav.into_device_maps(map_T_device, segment, nav_draws)
@@ -745,8 +749,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pitch-joint", metavar="NAME", help="head joint turning about a horizontal axis")
     parser.add_argument("--no-extrinsic-guess", action="store_true", help="leave extrinsic_guess out of config.yaml")
     parser.add_argument("--tracking-loss", type=float, default=d.tracking_loss, metavar="S",
-                        help="navigate: the device is lost this long halfway, then relocalizes in a new map"
+                        help="navigate: the device is lost this long, then relocalizes in a new map"
                              f" (default {d.tracking_loss:g})")
+    parser.add_argument("--tracking-loss-at", type=float, metavar="S",
+                        help="navigate: the loss begins S s after the start (default: centred on the leg of the"
+                             " tour whose middle is nearest halfway)")
     parser.add_argument("--no-initial-pose", action="store_true", help="navigate: leave /initialpose out")
 
 
@@ -777,6 +784,7 @@ def options_from_args(args: argparse.Namespace) -> SimOptions:
         pitch_joint=args.pitch_joint,
         extrinsic_guess=not args.no_extrinsic_guess,
         tracking_loss=args.tracking_loss,
+        tracking_loss_at=args.tracking_loss_at,
         initial_pose=not args.no_initial_pose,
     )
 

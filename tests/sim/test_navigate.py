@@ -150,16 +150,21 @@ def test_device_maps_are_y_up_and_the_floor_comes_in_the_map_of_its_time(simulat
     planes = [(t, np.array(m.coef)) for t, m in bag_messages(out)["/floor"]]
     before = [c for t, c in planes if t <= last]
     after = [c for t, c in planes if t >= first]
-    assert len(before) + len(after) == len(planes) and len(before) >= 25 and len(after) >= 20
+    assert len(before) + len(after) == len(planes) and len(before) >= 10 and len(after) >= 20
+    start = stamps[0]
+    lost_seconds = [k for k in range(61) if last < start + k * 1_000_000_000 < first]
+    assert len(planes) == 61 - len(lost_seconds) and len(lost_seconds) >= 7  # 1 Hz, none of the loss's
     assert np.abs(np.array(before) - coef[0]).max() < 0.006  # 1 mrad and 1 mm of noise
     assert np.abs(np.array(after) - coef[1]).max() < 0.006
     assert not any(last < t < first for t, _ in planes)
 
 
-def test_the_device_is_lost_halfway_for_the_time_asked(simulated, bag_messages):
-    for loss, out in ((8.0, simulated("rover", "navigate", 3, duration=60.0)),
-                      (5.0, simulated("rover", "navigate", 3, duration=60.0, tracking_loss=5.0))):
-        nav = load_truth(out).scenario["navigation"]
+def test_the_device_is_lost_for_the_time_asked_while_the_base_drives(simulated, bag_messages):
+    for loss, at, out in ((8.0, None, simulated("rover", "navigate", 3, duration=60.0)),
+                          (5.0, None, simulated("rover", "navigate", 3, duration=60.0, tracking_loss=5.0)),
+                          (8.0, 36.0, simulated("rover", "navigate", 3, duration=60.0, tracking_loss_at=36.0))):
+        truth = load_truth(out)
+        nav = truth.scenario["navigation"]
         lost = nav["tracking_loss"]
         d_stamps = np.array(sorted(ns(m.header.stamp) for _, m in bag_messages(out)["/device/pose"]))
         steps = np.diff(d_stamps)
@@ -167,9 +172,20 @@ def test_the_device_is_lost_halfway_for_the_time_asked(simulated, bag_messages):
         assert (d_stamps[i], d_stamps[i + 1]) == (lost["last_pose_ns"], lost["first_pose_ns"])
         assert steps[i] == round(loss * 1e9) and lost["duration"] == loss
         assert np.all(np.delete(steps, i) < 0.04e9)  # nothing else missing
-        assert abs((lost["last_pose_ns"] - d_stamps[0]) * 1e-9 - 30.0) < 0.02  # halfway
+        t_last = (lost["last_pose_ns"] - d_stamps[0]) * 1e-9
+        f_stamps, in_map = tum(out / "truth" / "footprint_map.tum")
+        inside = (f_stamps > lost["last_pose_ns"]) & (f_stamps < lost["first_pose_ns"])
+        moved = np.linalg.norm(np.diff(in_map[inside, :2, 3], axis=0), axis=1).sum()
+        if at is None:
+            # By default centred on the leg of the tour nearest halfway: the base drives straight through it.
+            legs = [(s["t0"], s["t1"]) for s in truth.scenario["segments"] if s["kind"] == "mixed"]
+            middle = min(((a + b) / 2 - 100.0 for a, b in legs), key=lambda m: abs(m - 30.0))
+            assert abs(t_last + loss / 2 - middle) < 0.02
+            turned = abs(np.diff(np.unwrap(yaw_of(in_map[inside])))).sum()
+            assert moved > 0.5 * loss * 0.4 and turned < 1e-9
+        else:
+            assert abs(t_last - at) < 0.02
         # The truth in the navigation map goes on through the loss; the device-map truth has no line there.
-        f_stamps, _ = tum(out / "truth" / "footprint_map.tum")
         assert np.all(np.diff(f_stamps) < 0.04e9) and len(f_stamps) == 1801
         t_stamps, _ = tum(out / "truth" / "footprint.tum")
         np.testing.assert_array_equal(t_stamps, d_stamps)

@@ -448,7 +448,9 @@ def test_cli_robot_config(tmp_path, tiny_robot_config):
     ("pepper", "bidir", {"lag": math.nan}, InputError, "lag"),
     ("pepper", "bidir", {"yaw_joint": "LShoulderPitch"}, ConfigError, "'LShoulderPitch' is not on the"),
     ("pepper", "navigate", {"duration": 20.0}, InputError, "at least 30.0 s"),
-    ("pepper", "navigate", {"duration": 30.0, "tracking_loss": 12.0}, InputError, "tracking_loss must be in"),
+    ("pepper", "navigate", {"duration": 30.0, "tracking_loss": 20.0}, InputError, "leaves less than 5 s"),
+    ("pepper", "navigate", {"duration": 30.0, "tracking_loss_at": 2.0}, InputError, "leaves less than 5 s"),
+    ("pepper", "navigate", {"tracking_loss": 0.0}, InputError, "tracking_loss must be a positive"),
     ("pepper", "navigate", {"odom_drift": 0.5}, InputError, "odom_drift"),
 ])
 def test_bad_requests_are_named(tmp_path, robot, scenario, options, error, match):
