@@ -46,18 +46,18 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from estimator.wire import daemon as dm
+from estimator.config import Config
+from estimator.core import poses
+from estimator.core.calibration import Calibration
 from estimator.core.interface import DevicePose, FootprintEstimate
 from estimator.io import messages as msgs
-from estimator.core import poses
-from estimator.wire import zenoh_io as zio
-from estimator.wire import replay as zt
-from estimator.core.calibration import Calibration
 from estimator.io.calibfile import read_calibration
-from estimator.config import Config
-from estimator.solve.online import OnlineEstimator, run_online
 from estimator.io.session import read_session
 from estimator.sim.simulate import SimOptions, simulate
+from estimator.solve.online import OnlineEstimator, run_online
+from estimator.wire import daemon as dm
+from estimator.wire import replay as zt
+from estimator.wire import zenoh_io as zio
 
 WINDOW = 600.0  # s of session time compared at each end of (b)
 WARMUP = 20  # round trips of (a) not counted (routes and caches settle)
@@ -355,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--via", choices=("daemon", "estimator"), default="daemon",
                         help="(b): replay into the daemon over Zenoh, or run_online straight into the estimator")
     parser.add_argument("--rate", type=float, default=20.0, help="(b) --via daemon: replay speed [x real time]")
-    parser.add_argument("--poses", type=int, default=600, help="(a): round trips measured (after %d warm-up)" % WARMUP)
+    parser.add_argument("--poses", type=int, default=600, help=f"(a): round trips measured (after {WARMUP} warm-up)")
     parser.add_argument("--pace", type=float, default=30.0, help="(a): device poses per second (0: back to back)")
     parser.add_argument("--seed", type=int, default=0, help="simulator seed")
     parser.add_argument("--out", type=Path, default=None, help="folder for the sessions (default: a temp folder)")

@@ -1,4 +1,4 @@
-"""The simulator: sessions in CONTRACT's layout, whose truth the bag messages reproduce.
+"""The simulator: sessions in the layout of docs/interface.md, whose truth the bag messages reproduce.
 
 Checks go from the bag (rosbags' AnyReader) through RobotModel and numpy,
 independently of the session reader.
@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import yaml
 
-from estimator.core import poses
 from estimator.config import Config
-from estimator.errors import ConfigError, InputError, SessionError
+from estimator.core import poses
 from estimator.core.kinematics import RobotModel
+from estimator.errors import ConfigError, InputError, SessionError
 from estimator.sim.simulate import (
     NOMINAL_MOUNT_P_DEVICE,
     NOMINAL_MOUNT_R_DEVICE,
@@ -30,7 +30,7 @@ from estimator.sim.simulate import (
     simulate,
 )
 
-CONTRACT_TYPES = {
+INTERFACE_TYPES = {
     "/device/pose": "geometry_msgs/msg/PoseStamped",
     "/joint_states": "sensor_msgs/msg/JointState",
     "/odom": "nav_msgs/msg/Odometry",
@@ -108,7 +108,7 @@ def test_every_scenario_writes_contract_topics_and_truth(simulated, bag_messages
         types = {c.topic: c.msgtype for c in reader.connections}
         assert reader.message_count == sum(len(v) for v in by_topic.values())
     for topic, msgtype in types.items():
-        assert CONTRACT_TYPES[topic] == msgtype
+        assert INTERFACE_TYPES[topic] == msgtype
     assert ("/odom" in types) == (scenario in ("rover", "rover-nofloor", "drift", "navigate"))
     assert ("/floor" in types) == (scenario != "rover-nofloor")
     assert ("/initialpose" in types) == (scenario == "navigate")
@@ -301,8 +301,9 @@ def test_rover_wheels_roll_with_the_base(simulated, bag_messages):
     out = simulated("rover", "rover", 1, duration=SHORT["rover"], **EXACT)
     by_topic = bag_messages(out)
     first, last = by_topic["/joint_states"][0][1], by_topic["/joint_states"][-1][1]
-    left = dict(zip(last.name, last.position))["wheel_left_joint"] - dict(zip(first.name, first.position))["wheel_left_joint"]
-    right = dict(zip(last.name, last.position))["wheel_right_joint"] - dict(zip(first.name, first.position))["wheel_right_joint"]
+    first_position, last_position = dict(zip(first.name, first.position)), dict(zip(last.name, last.position))
+    left = last_position["wheel_left_joint"] - first_position["wheel_left_joint"]
+    right = last_position["wheel_right_joint"] - first_position["wheel_right_joint"]
     # 7 m driven and one full turn: (l + r) r / 2 = path, (r - l) r / (2 * 0.22) = 2 pi.
     assert abs((left + right) * 0.10 / 2 - 7.0) < 1e-9
     assert abs((right - left) * 0.10 / 0.44 - 2 * math.pi) < 1e-9
@@ -420,7 +421,8 @@ def test_cli_writes_a_session_and_refuses_to_overwrite(tmp_path, capsys):
     assert "136 device poses" in capsys.readouterr().out
     doc = load_truth(out).scenario
     options = doc["options"]
-    assert (options["noise"], options["lag"], options["clock_offset"], options["device_rate"]) == (False, 0.05, -0.2, 15.0)
+    used = (options["noise"], options["lag"], options["clock_offset"], options["device_rate"])
+    assert used == (False, 0.05, -0.2, 15.0)
     before = (out / "truth" / "footprint.tum").read_bytes()
     with pytest.raises(SessionError, match="exists already"):
         main(parse(argv))
@@ -468,7 +470,10 @@ def test_a_scenario_needing_a_joint_the_robot_lacks(tmp_path, tiny_robot_config)
 
 
 def test_faults_joint_states_are_bidirs_own_samples(simulated, bag_messages) -> None:
-    """faults is bidir of the same seed with faults injected: the joint states it keeps are bidir's, noise and all."""
+    """The faults session is bidir of the same seed with faults injected.
+
+    The joint states it keeps are bidir's, noise and all.
+    """
     def joints(folder):
         out = {}
         for _, m in bag_messages(folder)["/joint_states"]:
