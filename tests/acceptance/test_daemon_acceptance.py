@@ -28,7 +28,7 @@ from estimator.wire import replay as zt
 from estimator.wire import zenoh_io as zio
 from estimator.wire.run import make_estimator
 from estimator.wire.zenoh_io import free_port
-from tests.support.daemon import RawClient, running_daemon, sim_config, write_config
+from tests.support.daemon import RawClient, running_daemon, sim_config, split_session, write_config
 from tests.support.loaded import truth_errors
 from tests.support.processes import start_run, wait_listening
 
@@ -97,26 +97,12 @@ def _connect(proc: subprocess.Popen, port: int, keys: zio.Keys) -> RawClient:
     return RawClient(f"tcp/127.0.0.1:{port}", keys)
 
 
-def _split_session(folder: Path, t_split: float, out: Path) -> tuple[Path, Path]:
-    """The session cut in two at t_split (log time), as two bags."""
-    from rosbags.highlevel import AnyReader
-
-    from estimator.io.bags import SessionWriter
-
-    parts = (out / "first", out / "second")
-    with AnyReader([folder / "session"], default_typestore=msgs.TYPESTORE) as reader, \
-            SessionWriter(parts[0]) as w1, SessionWriter(parts[1]) as w2:
-        for conn, t_ns, raw in reader.messages():
-            (w1 if t_ns * 1e-9 < t_split else w2).write_raw(conn.topic, conn.msgtype, t_ns * 1e-9, raw)
-    return parts
-
-
 def test_sigterm_and_restart_resume_as_accurate(simulated, tmp_path: Path) -> None:
     folder = simulated("pepper", "drift", 1, duration=120.0)
     config = sim_config(folder)
     config_path = write_config(tmp_path / "config.yaml", folder)
     truth = load_truth(folder)
-    first, second = _split_session(folder, float(truth.stamps[0] + 60.0), tmp_path)
+    first, second = split_session(folder / "session", float(truth.stamps[0] + 60.0), tmp_path)
     state_file = tmp_path / "state.yaml"
     keys = zio.Keys(config.daemon.prefix)
     errors = []

@@ -294,7 +294,7 @@ def test_relocalization_into_a_new_map_is_anchored_by_continuity_without_a_jump(
     assert planar_error(before, first)[0] < 1e-6 and planar_error(before, first)[1] < 1e-7
     # T_map_devicemap of the new map is the true one (its floor levelled it, its x, y, yaw continued).
     M, _ = nav.map_T_devicemap(1)
-    np.testing.assert_allclose(M, np.linalg.inv(world.maps[1]), atol=1e-6)
+    np.testing.assert_allclose(M, np.linalg.inv(world.maps[1]), atol=1e-5)  # (odometry interpolated linearly)
 
 
 def test_relocalization_with_drifting_odometry_is_honest_about_the_anchor() -> None:

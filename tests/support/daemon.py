@@ -56,6 +56,20 @@ def write_config(path: Path, folder: Path, **daemon: Any) -> Path:
     return path
 
 
+def split_session(session: Path, t_split: float, out: Path) -> tuple[Path, Path]:
+    """A session cut in two at ``t_split`` (log time [s]), as two bags ``out/first`` and ``out/second``."""
+    from rosbags.highlevel import AnyReader
+
+    from estimator.io.bags import SessionWriter
+
+    parts = (out / "first", out / "second")
+    with AnyReader([session], default_typestore=msgs.TYPESTORE) as reader, \
+            SessionWriter(parts[0]) as w1, SessionWriter(parts[1]) as w2:
+        for conn, t_ns, raw in reader.messages():
+            (w1 if t_ns * 1e-9 < t_split else w2).write_raw(conn.topic, conn.msgtype, t_ns * 1e-9, raw)
+    return parts
+
+
 @dataclass
 class Footprint:
     """One answer: the device stamp it answers, map_T_footprint, its arrival time (perf_counter)."""
