@@ -25,10 +25,13 @@ one run:
     and at its end.
 
 Both peers and the daemon share this process (and its GIL): the bare hop
-pays the same, so the ratio is what the daemon adds.
+pays the same, so the ratio is what the daemon adds. The daemon runs with
+its navigation map (``<prefix>/tf`` re-sent at ``nav.tf_rate``, ``/pose``),
+as ``slamcal run`` does; ``--no-nav`` leaves it out (the same run without it,
+for the ratio).
 
 Usage: python scripts/bench_daemon.py [--duration 3600] [--via daemon|estimator] [--rate 20]
-       [--poses 600] [--pace 30] [--seed 0] [--out DIR]
+       [--poses 600] [--pace 30] [--seed 0] [--out DIR] [--no-nav]
 """
 
 from __future__ import annotations
@@ -55,12 +58,14 @@ from estimator.io.calibfile import read_calibration
 from estimator.io.session import read_session
 from estimator.sim.simulate import SimOptions, simulate
 from estimator.solve.online import OnlineEstimator, run_online
+from estimator.wire.run import make_localizer
 from estimator.wire import daemon as dm
 from estimator.wire import replay as zt
 from estimator.wire import zenoh_io as zio
 
 WINDOW = 600.0  # s of session time compared at each end of (b)
 WARMUP = 20  # round trips of (a) not counted (routes and caches settle)
+NAV = True  # the daemon runs its navigation map (--no-nav: without)
 
 
 def rss_mb() -> float:
@@ -146,8 +151,9 @@ class DaemonRun:
 
     def _target(self) -> None:
         try:
+            nav = make_localizer(self.config) if NAV else None
             self.box["report"] = dm.run_daemon(self.config, self.estimator, listen=[self.endpoint], state_file="",
-                                               stop_event=self._stop, ready=self._ready)
+                                               stop_event=self._stop, ready=self._ready, nav=nav)
         except BaseException as exc:  # noqa: BLE001 - handed to the caller
             self.box["error"] = exc
             self._ready.set()
@@ -359,7 +365,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pace", type=float, default=30.0, help="(a): device poses per second (0: back to back)")
     parser.add_argument("--seed", type=int, default=0, help="simulator seed")
     parser.add_argument("--out", type=Path, default=None, help="folder for the sessions (default: a temp folder)")
+    parser.add_argument("--no-nav", action="store_true",
+                        help="the daemon without its navigation map (<prefix>/tf, /pose): for the ratio")
     args = parser.parse_args(argv)
+    global NAV
+    NAV = not args.no_nav
+    print(f"daemon {'with' if NAV else 'without'} its navigation map (<prefix>/tf at nav.tf_rate, /pose)")
     out = args.out or Path(tempfile.mkdtemp(prefix="slamcal-bench-daemon-"))
     rss_process = rss_mb()
 

@@ -116,6 +116,11 @@ class SessionWriter:
         raw = msgs.encode_pose_with_covariance(stamp, frame_id, translation, quat_xyzw, covariance_ros)
         self.write_raw(topic, msgs.POSE_WITH_COVARIANCE, stamp, raw)
 
+    def transforms(self, topic: str, log_time: float,
+                   transforms: list[tuple[float, str, str, np.ndarray, np.ndarray]]) -> None:
+        """A TFMessage: (stamp, parent, child, translation, quaternion xyzw) each (``messages.encode_tf_message``)."""
+        self.write_raw(topic, msgs.TF_MESSAGE, log_time, msgs.encode_tf_message(transforms))
+
     def close(self) -> Path:
         """Finish the file and move it into place."""
         self._writer.close()

@@ -53,6 +53,8 @@ log = logging.getLogger(__name__)
 
 Deserializer = Callable[[bytes, str], object]  # (raw bytes, message type) -> message
 
+INITIAL_POSE_TOPIC = "/initialpose"  # the navigation map's anchor (RViz's "2D Pose Estimate"), optional
+
 # What a damaged payload can make rosbags' deserialisers (CDR, ROS 1) raise.
 _DECODE_ERRORS = (SerdeError, struct.error, ValueError, IndexError, KeyError, TypeError,
                   AttributeError, AssertionError, OverflowError, UnicodeDecodeError)
@@ -327,6 +329,48 @@ def _why(report: InputReport) -> str:
     if not totals:
         return ""
     return "; input problems: " + ", ".join(f"{r} {k}" for r, k in sorted(totals.items()))
+
+
+@dataclass(frozen=True)
+class InitialPoseValue:
+    """One validated ``/initialpose`` of a session: stamp on the robot clock [s], the pose, its covariance."""
+
+    stamp: float
+    frame_id: str
+    map_T_footprint: np.ndarray  # (4, 4)
+    covariance_ros: np.ndarray  # (6, 6) ROS order, map axes
+
+
+def read_initial_poses(path: str | Path, config: Config,
+                       report: InputReport | None = None) -> list[InitialPoseValue]:
+    """The session's ``/initialpose`` messages (none: []), checked as the daemon checks them, sorted by stamp.
+
+    Their frame must be the navigation map's (``nav.map_frame``); rejections go to ``report``.
+
+    Raises:
+        SessionError: the path is missing or not a readable bag.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise SessionError(f"session not found: {path}")
+    report = report if report is not None else InputReport()
+    raw, deserialize = _read_raw(path, {INITIAL_POSE_TOPIC: msgs.POSE_WITH_COVARIANCE}, report)
+    out = []
+    for log_time, data, _conn in raw[INITIAL_POSE_TOPIC].items:
+        try:
+            msg = deserialize(data, msgs.POSE_WITH_COVARIANCE)
+            value, cov = msgs.pose_from_msg(msg), msgs.covariance_from_msg(msg)
+        except _DECODE_ERRORS as exc:
+            report.add(INITIAL_POSE_TOPIC, log_time, Reason.MALFORMED,
+                       f"not a valid {msgs.POSE_WITH_COVARIANCE} ({type(exc).__name__})")
+            continue
+        checked = validate.check_initial_pose(value, cov, INITIAL_POSE_TOPIC, report, config.validation,
+                                              config.nav.map_frame)
+        if checked is not None:
+            pose, cov = checked
+            out.append(InitialPoseValue(pose.stamp, pose.frame_id, poses.matrix_from_tq(pose.translation,
+                                                                                           pose.quat_xyzw), cov))
+    return sorted(out, key=lambda p: p.stamp)
 
 
 def _read_raw(path: Path, wanted: dict[str, str], report: InputReport) -> tuple[dict[str, _Raw], Deserializer]:

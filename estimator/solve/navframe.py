@@ -1306,7 +1306,93 @@ class NavFrame:
         self.restored = True
 
 
+# --------------------------------------------------------------------------- offline (slamcal smooth --frame map)
+
+
+@dataclass
+class NavTrajectory:
+    """A session's footprints in the navigation map (``navigate_offline``).
+
+    Attributes:
+        stamps: (N,) the device stamps [s].
+        map_T_footprint: (N, 4, 4) planar (z = 0, no roll or pitch) in ``map``.
+        covariance_ros: (N, 6, 6) ROS order, map axes; x, y and yaw filled.
+        map_T_odom: (N, 4, 4) ``T_map_footprint * T_odom_footprint^-1``; None without odometry.
+        segment: (N,) the map segment of each.
+        map_T_devicemap: {segment: (4, 4)} ``T_map_devicemap`` of each map segment.
+        map_frame: the navigation map's frame name.
+        health: the localizer's report at the end (anchor, relocalizations, ...).
+    """
+
+    stamps: np.ndarray
+    map_T_footprint: np.ndarray
+    covariance_ros: np.ndarray
+    map_T_odom: np.ndarray | None
+    segment: np.ndarray
+    map_T_devicemap: dict[int, np.ndarray]
+    map_frame: str
+    health: dict[str, Any]
+
+
+def navigate_offline(config: Config, stamps: np.ndarray, map_T_footprint: np.ndarray, covariance_ros: np.ndarray,
+                     breaks: np.ndarray, odom_T_footprint: np.ndarray | None = None, floor: np.ndarray | None = None,
+                     initial_poses: list[InitialPose] | tuple[InitialPose, ...] = ()) -> NavTrajectory:
+    """A session's footprints (device map) into the navigation map, as the daemon's localizer places them.
+
+    The samples go through ``NavFrame`` in stamp order on one clock (the device's: give initial poses
+    on it too); the first initial pose comes before the first footprint (the whole session in its frame),
+    later ones at their stamps. Then every footprint is placed again with its segment's final
+    ``T_map_devicemap`` (offline, later evidence counts for earlier poses too).
+
+    Args:
+        config: the slamcal config (``nav``, ``noise``, ``validation``).
+        stamps: (N,) [s], increasing.
+        map_T_footprint: (N, 4, 4) the footprint in the device's map (smoothed).
+        covariance_ros: (N, 6, 6) ROS order, device-map axes.
+        breaks: (N,) bool: the device's stream broke before this sample (a gap or a relocalization jump):
+            the map may have changed (odometry and the footprint tell).
+        odom_T_footprint: (N, 4, 4) odometry at the stamps; None: the base did not move.
+        floor: (N, 4) the floor plane in the device map at each stamp, or None.
+        initial_poses: where the footprint was in ``map``, stamped on the same clock.
+    """
+    nav = NavFrame(config)
+    pending = sorted(initial_poses, key=lambda p: p.stamp)
+    if pending:
+        nav.on_initial_pose(pending.pop(0))
+    N = len(stamps)
+    seg = np.zeros(N, dtype=int)
+    last_floor: np.ndarray | None = None
+    for k in range(N):
+        t = float(stamps[k])
+        if odom_T_footprint is not None:
+            nav.on_odom(OdomSample(t, nav.odom_frame, nav.footprint_frame, odom_T_footprint[k]))
+        if floor is not None and np.all(np.isfinite(floor[k])) and (last_floor is None
+                                                                    or not np.array_equal(floor[k], last_floor)):
+            nav.on_floor(FloorSample(t, floor[k]))
+            last_floor = floor[k]
+        event = Event.GAP if k and breaks[k] else Event.OK
+        nav.on_footprint(FootprintEstimate(t, "", map_T_footprint[k], covariance_ros[k], robot_stamp=t), event)
+        while pending and pending[0].stamp <= t:
+            nav.on_initial_pose(pending.pop(0))
+        seg[k] = nav.current if nav.current is not None else -1
+    out = np.empty((N, 4, 4))
+    covs = np.empty((N, 6, 6))
+    for k in range(N):
+        s = nav.graph.segments[int(seg[k])]
+        T = compose(s.P, s.leveled(map_T_footprint[k]))  # type: ignore[arg-type]
+        out[k] = lift(T)
+        covs[k] = ros_planar(nav._footprint_cov(s, T, np.asarray(covariance_ros[k], dtype=float)))
+    map_T_odom = None
+    if odom_T_footprint is not None:
+        map_T_odom = np.stack([lift(compose(planar(out[k]), inverse(planar(odom_T_footprint[k])))) for k in range(N)])
+    devicemaps = {sid: nav.map_T_devicemap(sid)[0] for sid in nav.graph.segments  # type: ignore[index]
+                  if nav.map_T_devicemap(sid) is not None}
+    return NavTrajectory(np.asarray(stamps, dtype=float).copy(), out, covs, map_T_odom, seg, devicemaps,
+                         nav.map_frame, nav.health())
+
+
 __all__ = [
-    "Anchor", "IDENTITY", "Link", "NavFrame", "NavGraph", "OdomDrift", "OdomSpan", "PlaneMean", "Segment", "between",
-    "carried", "compose", "footprint_plane", "interpolate", "inverse", "level_transform", "lift", "planar", "wrap",
+    "Anchor", "IDENTITY", "Link", "NavFrame", "NavGraph", "NavTrajectory", "OdomDrift", "OdomSpan", "PlaneMean",
+    "Segment", "between", "carried", "compose", "footprint_plane", "interpolate", "inverse", "level_transform", "lift",
+    "navigate_offline", "planar", "wrap",
 ]

@@ -60,6 +60,7 @@ CHUNK = 10000  # device poses per vectorised block at least (a tenth of the sess
 PROGRESS_POSES = 50000  # sessions this long log their progress (INFO, about every 10%)
 FOOTPRINT_TOPIC = "/footprint/pose"
 CALIBRATION_TOPIC = "/calibration"
+TF_TOPIC = "/tf"
 
 
 @dataclass
@@ -373,6 +374,42 @@ def write_bag(result: SmoothResult, path: str | Path) -> Path:
     return Path(path)
 
 
+def write_nav_bag(result: SmoothResult, nav: Any, path: str | Path, odom_frame: str, footprint_frame: str) -> Path:
+    """``--frame map --bag``: ``/footprint/pose`` in the navigation map, ``/calibration``, and ``/tf``.
+
+    ``/tf`` holds, per device pose, ``map -> odom`` and ``odom -> footprint`` (``map -> footprint`` without
+    odometry), all stamped the device stamp: the session's robot moving in ``map``, for Foxglove or RViz.
+
+    Args:
+        result: the smoothed session (its ``/calibration``).
+        nav: its ``estimator.solve.navframe.NavTrajectory``.
+        path: the bag folder to write.
+        odom_frame: the odometry frame's name on ``/tf``.
+        footprint_frame: the footprint frame's name on ``/tf``.
+    """
+    kt, kq = poses.to_tq(result.keyframe_X)
+    kt, kq = kt.reshape(-1, 3), kq.reshape(-1, 4)
+    t, q = poses.to_tq(nav.map_T_footprint)
+    t, q = t.reshape(-1, 3), q.reshape(-1, 4)
+    with SessionWriter(path) as writer:
+        for k in range(len(result.keyframe_stamps)):
+            cov = covariance_in_mount_axes(gtsam.Pose3(result.keyframe_X[k]), result.keyframe_covariance[k])
+            writer.pose_with_covariance(CALIBRATION_TOPIC, float(result.keyframe_stamps[k]), result.mount_frame,
+                                        kt[k], kq[k], cov)
+        for i in range(len(nav.stamps)):
+            stamp = float(nav.stamps[i])
+            writer.pose_with_covariance(FOOTPRINT_TOPIC, stamp, nav.map_frame, t[i], q[i], nav.covariance_ros[i])
+            if nav.map_T_odom is None:
+                items = [(stamp, nav.map_frame, footprint_frame, t[i], q[i])]
+            else:
+                mt, mq = poses.to_tq(nav.map_T_odom[i])
+                odom_T_footprint = poses.inverse(nav.map_T_odom[i]) @ nav.map_T_footprint[i]
+                ot, oq = poses.to_tq(odom_T_footprint)
+                items = [(stamp, nav.map_frame, odom_frame, mt, mq), (stamp, odom_frame, footprint_frame, ot, oq)]
+            writer.transforms(TF_TOPIC, stamp, items)
+    return Path(path)
+
+
 def write_tum_trajectory(result: SmoothResult, path: str | Path) -> Path:
     """``traj.tum``: ``stamp tx ty tz qx qy qz qw`` per device pose, sorted (atomic write)."""
     what = "corrected (smoothed X, floor alignment)" if result.adjusted else "uncorrected (calibration X)"
@@ -392,7 +429,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="traj.tum to write (the footprint in map)")
     parser.add_argument("--no-adjust", action="store_true",
                         help="the uncorrected footprint: the calibration's X only, no smoothing or floor alignment")
-    parser.add_argument("--bag", type=Path, help="also write rosbag2 MCAP with /footprint/pose and /calibration")
+    parser.add_argument("--bag", type=Path, help="also write rosbag2 MCAP with /footprint/pose and /calibration "
+                                                  "(with --frame map: and /tf)")
+    parser.add_argument("--frame", choices=("device_map", "map"), default="device_map",
+                        help="device_map: the footprint in the device's own map (default); map: in the navigation "
+                             "map (z up, the floor at z = 0), anchored by the session's /initialpose or "
+                             "--initial-pose, else at the first footprint")
+    parser.add_argument("--initial-pose", metavar="X,Y,YAW",
+                        help="--frame map: the footprint's pose in map at the first device pose [m, m, rad] "
+                             "(instead of the session's /initialpose)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -408,11 +453,16 @@ def main(args: argparse.Namespace) -> int:
         if calibration.mount_frame and calibration.mount_frame != config.robot.mount_frame:
             raise ConfigError(f"{args.calibration}: mount_frame '{calibration.mount_frame}' differs from the "
                               f"config's robot.mount_frame '{config.robot.mount_frame}'")
+    initial_pose = _parse_initial_pose(args.initial_pose) if getattr(args, "initial_pose", None) else None
+    if initial_pose is not None and args.frame != "map":
+        raise ConfigError("--initial-pose: only with --frame map")
     robot = RobotModel(config.robot)
     samples, timing = read_timed_session(args.session, config, robot, calibration, estimate=not args.no_adjust)
     print(timing.summary())
     bar = None if getattr(args, "quiet", False) or len(samples) < PROGRESS_POSES else ProgressBar()
     result = smooth(samples, config, calibration, adjust=not args.no_adjust, progress=bar)
+    if args.frame == "map":
+        return _main_in_map(args, config, samples, timing, result, initial_pose)
     write_tum_trajectory(result, args.out)
     print(f"{args.out}: {len(result.stamps)} footprints ({'corrected' if result.adjusted else 'uncorrected'}), "
           f"{samples.duration:.1f} s of session in {result.info['total_s']:.2f} s")
@@ -423,5 +473,71 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["SmoothResult", "add_arguments", "main", "smooth", "smooth_floor", "solve_keyframes", "write_bag",
-           "write_tum_trajectory"]
+def _parse_initial_pose(text: str) -> tuple[float, float, float]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise ConfigError(f"--initial-pose {text!r}: expected X,Y,YAW (three finite numbers: m, m, rad)")
+    return values  # type: ignore[return-value]
+
+
+def in_map(samples: Samples, result: SmoothResult, config: Config, initial: list[Any]) -> Any:
+    """The smoothed footprints in the navigation map (``navframe.navigate_offline``): a ``NavTrajectory``.
+
+    Args:
+        samples: the session (segments, odometry, floor).
+        result: its smoothing.
+        config: the slamcal config.
+        initial: ``core.interface.InitialPose``s stamped on the device clock.
+    """
+    from estimator.solve.navframe import navigate_offline  # (same layer) the navigation map, when asked for
+
+    seg = np.asarray(samples.segment)
+    breaks = np.r_[False, seg[1:] != seg[:-1]]
+    odom = samples.odom_T_footprint
+    if odom is not None and np.allclose(odom, np.eye(4)):
+        odom = None  # no /odom: the base stood (map -> footprint on /tf)
+    return navigate_offline(config, result.stamps, result.map_T_footprint, result.covariance_ros, breaks, odom,
+                            samples.floor, initial)
+
+
+def _main_in_map(args: argparse.Namespace, config: Config, samples: Samples, timing: Any, result: SmoothResult,
+                 initial_pose: tuple[float, float, float] | None) -> int:
+    """``slamcal smooth --frame map``: the trajectory (and ``--bag``) in the navigation map."""
+    from estimator.core.interface import InitialPose
+    from estimator.core.samples import InputReport
+    from estimator.io.session import INITIAL_POSE_TOPIC, read_initial_poses
+    from estimator.solve import navframe as nf
+
+    if initial_pose is not None:
+        cov = np.diag([nf.DEFINITION_SIGMA**2] * 2 + [0.0] * 3 + [nf.DEFINITION_SIGMA**2])
+        initial = [InitialPose(float(samples.stamps[0]), config.nav.map_frame, nf.lift(initial_pose), cov)]
+        source = f"--initial-pose {args.initial_pose}"
+    else:
+        report = InputReport()
+        found = read_initial_poses(args.session, config, report)
+        for (topic, reason), n in sorted(report.counts.items()):
+            print(f"{topic}: {n} rejected ({reason})")
+        # On the device clock, as the samples are (a robot stamp u is device time u + time_offset).
+        initial = [InitialPose(p.stamp + timing.time_offset if p.stamp > 0 else float(samples.stamps[0]),
+                               p.frame_id, p.map_T_footprint, p.covariance_ros) for p in found]
+        source = f"{len(found)} {INITIAL_POSE_TOPIC}" if found else "none: the first footprint is the origin"
+    nav = in_map(samples, result, config, initial)
+    header = (f"slamcal smooth --frame map: map_T_footprint in {nav.map_frame} (the navigation map, planar), "
+              f"anchored by {source}\nstamp tx ty tz qx qy qz qw")
+    write_tum(args.out, nav.stamps, nav.map_T_footprint, header=header)
+    h = nav.health
+    print(f"{args.out}: {len(nav.stamps)} footprints in {nav.map_frame} (anchor: {source}; "
+          f"{h['map_segments']} device map segment(s), {h['relocalizations']} relocalization(s)), "
+          f"{samples.duration:.1f} s of session")
+    if args.bag is not None:
+        write_nav_bag(result, nav, args.bag, "odom", config.robot.footprint_frame)
+        print(f"{args.bag}: {FOOTPRINT_TOPIC} ({len(nav.stamps)}, in {nav.map_frame}), {TF_TOPIC} "
+              f"({len(nav.stamps)}), {CALIBRATION_TOPIC} ({len(result.keyframe_stamps)})")
+    return 0
+
+
+__all__ = ["SmoothResult", "add_arguments", "in_map", "main", "smooth", "smooth_floor", "solve_keyframes", "write_bag",
+           "write_nav_bag", "write_tum_trajectory"]
