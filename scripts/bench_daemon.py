@@ -58,10 +58,10 @@ from estimator.io.calibfile import read_calibration
 from estimator.io.session import read_session
 from estimator.sim.simulate import SimOptions, simulate
 from estimator.solve.online import OnlineEstimator, run_online
-from estimator.wire.run import make_localizer
 from estimator.wire import daemon as dm
 from estimator.wire import replay as zt
 from estimator.wire import zenoh_io as zio
+from estimator.wire.run import make_localizer
 
 WINDOW = 600.0  # s of session time compared at each end of (b)
 WARMUP = 20  # round trips of (a) not counted (routes and caches settle)

@@ -1,6 +1,8 @@
-"""The navigation outputs end to end: ``slamcal run`` in a child process, a navigate session replayed at 2x,
-a navigation stack's view of ``<prefix>/tf`` and ``<prefix>/pose`` (``tests.support.tf_consumer``, written from
-what tf2 and Nav2 do, not from slamcal's code) compared with the session's truth in ``map``.
+"""The navigation outputs end to end, through a navigation stack's view of them.
+
+``slamcal run`` in a child process, a navigate session replayed at 2x, ``<prefix>/tf`` and ``<prefix>/pose``
+seen as tf2 and Nav2 see them (``tests.support.tf_consumer``, written from what they do, not from slamcal's
+code) and compared with the session's truth in ``map``.
 
 The session's initial pose comes 1 s after its start (the robot still stands): before it, the first
 footprint is the origin (as the status says) and ``map -> odom`` is stamped ``nav.transform_tolerance``
