@@ -483,3 +483,24 @@ def test_per_pose_path_is_cheap() -> None:
 def test_initial_pose_is_an_initial_pose_dataclass() -> None:
     p = InitialPose(1.0, "map", np.eye(4), np.eye(6))
     assert p.frame_id == "map"
+
+
+def test_the_estimators_floor_is_per_map_segment(tmp_path) -> None:
+    """A floor seen in one device map does not hold in another (``on_map_segment``); back, it holds again."""
+    from estimator.config import RobotConfig
+    from estimator.core.interface import FloorSample
+    from estimator.solve.passthrough import PassThroughEstimator
+    from tests.support.paths import ROOT
+
+    config = Config(robot=RobotConfig(urdf=ROOT / "config" / "robots" / "rover.urdf", mount_frame="pan_tilt_head",
+                                      footprint_frame="base_footprint"))
+    est = PassThroughEstimator(config)
+    est.on_floor(FloorSample(1.0, np.array([0.0, 1.0, 0.0, 1.2])))
+    assert est._floor == [0.0, 1.0, 0.0, 1.2]
+    est.on_map_segment(1)
+    assert est._floor is None
+    est.on_floor(FloorSample(2.0, np.array([0.0, 1.0, 0.0, 0.4])))
+    est.on_map_segment(0)
+    assert est._floor == [0.0, 1.0, 0.0, 1.2]
+    est.on_map_segment(1)
+    assert est._floor == [0.0, 1.0, 0.0, 0.4]

@@ -289,3 +289,39 @@ def test_the_navigation_map_is_saved_and_restored(config, tmp_path):
     assert np.allclose(a["translation"], b["translation"], atol=1e-9)
     first = nf.planar(poses.from_tq(listener.map_odom()[0][1].translation, listener.map_odom()[0][1].quat_xyzw))
     assert math.hypot(first[0] - nf.planar(MAP_T_ODOM)[0], first[1] - nf.planar(MAP_T_ODOM)[1]) < 2e-3
+
+
+def test_mutated_initial_poses_never_take_the_daemon_down(config, tmp_path):
+    """Fuzzing: 600 mutated PoseWithCovarianceStamped payloads on <prefix>/initialpose, then a good one."""
+    from tests.support.fuzz import mutate
+
+    rng = np.random.default_rng(5)
+    robot = Robot(config)
+    seeds = [initial_pose_payload(float(rng.uniform(0, 100)), tuple(rng.normal(size=3)),
+                                  frame=str(rng.choice(["map", "odom", ""]))) for _ in range(8)]
+    with start(config, tmp_path) as (endpoint, keys, box):
+        client = Client(endpoint, keys)
+        initial = client.session.declare_publisher(keys.initialpose, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                   reliability=zenoh.Reliability.RELIABLE)
+        enc = zio.cdr_encoding(msgs.POSE_WITH_COVARIANCE)
+        try:
+            robot.send(client, 20.0, 20.4)
+            for i in range(600):
+                _, payload = mutate(seeds[i % len(seeds)], rng, seeds)
+                initial.put(payload, encoding=enc)
+            robot.send(client, 20.4, 20.8)
+            initial.put(initial_pose_payload(20.78, robot.truth(20.78)), encoding=enc)
+            robot.send(client, 20.8, 21.4)
+            status = client.status_where(lambda s: s["inputs"]["initialpose"]["received"] == 601
+                                         and s["queue_depth"] == 0, timeout=20.0)
+        finally:
+            client.close()
+    counts = status["inputs"]["initialpose"]
+    assert counts["accepted"] + counts["rejected"] == 601
+    assert status["estimator_errors"] == {} and status["last_error"] is None
+    assert "internal_error" not in status["rejected"].get("initialpose", {})
+    assert status["nav"]["tracking"] == "ok" and status["health"]["state"] == "ok"
+    # The last (good) one anchors the map: the pose now is the truth.
+    p = status["nav"]["pose"]
+    truth = robot.truth(21.38)
+    assert math.hypot(p["x"] - truth[0], p["y"] - truth[1]) < 0.01
