@@ -12,7 +12,14 @@ Keys (the interface reference, docs/interface.md): inputs
 ``<prefix>/floor``; outputs ``<prefix>/footprint/pose``,
 ``<prefix>/calibration`` (latched: late joiners get the last value, through a
 ``zenoh.ext`` advanced subscriber with history or a plain ``get``) and
-``<prefix>/status`` (its fields: ``wire.status``).
+``<prefix>/status`` (its fields: ``wire.status``). Under the ``bridge`` and
+``rmw_zenoh`` profiles (``ros.profile``) the same streams are ROS topics
+instead, with rmw_zenoh's tokens and attachments (``wire.ros``): the daemon
+declares every input and output through a ``wire.ros.Wire``.
+
+Stamps: each footprint carries its device pose's header stamp exactly
+(integer nanoseconds, ``DevicePose.stamp_ns``), not the float seconds the
+estimators compute with.
 
 With a navigation map (a ``core.interface.Localizer``; ``slamcal run`` always
 has one): input ``<prefix>/initialpose``, outputs ``<prefix>/pose`` (latched)
@@ -21,9 +28,10 @@ thread of its own re-sends the latest ``map -> odom`` at ``nav.tf_rate`` Hz,
 stamped the robot's latest time (its newest odometry or joint-state stamp)
 plus ``nav.transform_tolerance`` (a re-send whose stamp would not be newer is
 skipped: tf2 drops repeated stamps), and at once when the robot's clock comes
-within half the tolerance of the newest stamp sent (odometry in a burst): it reads the transform the worker last
-computed and the newest robot stamp the Zenoh callbacks saw, and never waits
-for the worker (a busy worker delays the transform's value, never its stamp).
+within half the tolerance of the newest stamp sent (odometry in a burst): it
+reads the transform the worker last computed and the newest robot stamp the
+Zenoh callbacks saw, and never waits for the worker (a busy worker delays the
+transform's value, never its stamp).
 
 Log: every rejection and note is logged too, the first of each key and
 reason with its detail, then a count at most every ``wire.status.LOG_PERIOD``
@@ -69,6 +77,7 @@ from estimator.core.kinematics import RobotModel
 from estimator.core.plain import to_plain
 from estimator.core.samples import InputReport
 from estimator.io import messages as msgs
+from estimator.wire import ros
 from estimator.wire import zenoh_io as zio
 from estimator.wire.inputs import CLOCK_RESET, InputDecoder, StreamClocks, one_line
 from estimator.wire.state import (
@@ -127,7 +136,7 @@ class Daemon:
         self.state_file = state_file
         self.started = time.monotonic()
         self.queue: queue.Queue[_Input] = queue.Queue(maxsize=QUEUE_SIZE)
-        self.counts = Counters(keys)  # shared by the callbacks, the worker and the main thread
+        self.counts = Counters(keys, ros.Profile(keys, config.ros).name)  # shared by callbacks, worker, main thread
         self._lock = self.counts.lock  # guards the counts and _pending_state
         self.state_saves = 0
         self.state_errors = 0
@@ -149,14 +158,14 @@ class Daemon:
         robot_joints = frozenset(robot.joint_names) if isinstance(robot, RobotModel) else None
         self._decoder = InputDecoder(config.validation, robot_joints, config.nav.map_frame)  # on the Zenoh threads
         self._clocks = StreamClocks(config.validation)  # on the worker
-        self.subscribers: list[Any] = []
-        self.footprint_pub: Any = None
-        self.calibration_pub: zio.LatchedPublisher | None = None
-        self.status_pub: Any = None
+        self.wire: ros.Wire | None = None  # the streams' keys under ros.profile, made in declare()
+        self.footprint_pub: ros.Outlet | None = None
+        self.calibration_pub: ros.Outlet | None = None
+        self.status_pub: ros.Outlet | None = None
         # The navigation map's outputs. The re-send thread reads _resend (replaced in one assignment
         # by the worker) and _robot_latest (set by the odometry and joint callbacks), nothing else.
-        self.tf_pub: Any = None
-        self.pose_pub: zio.LatchedPublisher | None = None
+        self.tf_pub: ros.Outlet | None = None
+        self.pose_pub: ros.Outlet | None = None
         self.input_keys = zio.INPUT_KEYS + (zio.NAV_INPUT_KEYS if nav is not None else ())
         self._resend: NavTransform | None = None
         self._robot_latest: float | None = None
@@ -173,23 +182,15 @@ class Daemon:
 
     def declare(self) -> None:
         """Publishers first (answers can go out as soon as inputs come in), then subscribers."""
-        z = self.zsession
-        self.footprint_pub = z.declare_publisher(
-            self.keys.footprint_pose, encoding=zio.cdr_encoding(msgs.POSE_WITH_COVARIANCE),
-            congestion_control=zenoh.CongestionControl.BLOCK, express=True,
-        )
-        self.calibration_pub = zio.LatchedPublisher(
-            z, self.keys.calibration, zio.cdr_encoding(msgs.POSE_WITH_COVARIANCE),
-        )
-        self.status_pub = z.declare_publisher(self.keys.status, encoding=zio.JSON_ENCODING)
+        wire = self.wire = ros.Wire(self.zsession, self.keys, self.config.ros)
+        self.footprint_pub = wire.publisher(zio.FOOTPRINT_POSE, express=True)
+        self.calibration_pub = wire.publisher(zio.CALIBRATION)  # latched
+        self.status_pub = wire.publisher(zio.STATUS)
         if self.nav is not None:
-            self.tf_pub = z.declare_publisher(
-                self.keys.tf, encoding=zio.cdr_encoding(msgs.TF_MESSAGE),
-                congestion_control=zenoh.CongestionControl.BLOCK, express=True,
-            )
-            self.pose_pub = zio.LatchedPublisher(z, self.keys.pose, zio.cdr_encoding(msgs.POSE_WITH_COVARIANCE))
+            self.tf_pub = wire.publisher(zio.TF, express=True)
+            self.pose_pub = wire.publisher(zio.POSE)  # latched
         for kind in self.input_keys:
-            self.subscribers.append(z.declare_subscriber(self.keys.key(kind), self._callback(kind)))
+            wire.subscriber(kind, self._callback(kind))
 
     def start_worker(self) -> None:
         """Start the one thread that calls the estimator (and the TF re-send thread, with a navigation map)."""
@@ -206,8 +207,8 @@ class Daemon:
 
     def undeclare_inputs(self) -> None:
         """Stop receiving (first thing at shutdown)."""
-        zio.close_quietly(*self.subscribers)
-        self.subscribers = []
+        if self.wire is not None:
+            self.wire.close_inputs()
 
     def stop_worker(self, timeout: float = 5.0) -> bool:
         """Stop the worker (and the TF re-send thread); True when it has ended (the estimator is then free to call)."""
@@ -223,16 +224,17 @@ class Daemon:
         return True
 
     def undeclare_outputs(self) -> None:
-        """Stop publishing (last thing before the session closes)."""
-        zio.close_quietly(self.footprint_pub, self.calibration_pub, self.status_pub, self.tf_pub, self.pose_pub)
+        """Stop publishing and leave the ROS graph (last thing before the session closes)."""
+        if self.wire is not None:
+            self.wire.close()
 
     # ---- Zenoh callbacks (Zenoh threads: decode, validate, enqueue; nothing more)
 
     def _callback(self, kind: str) -> Any:
-        def on_sample(sample: zenoh.Sample) -> None:
+        def on_sample(encoding: str, payload: bytes) -> None:
             t_recv = time.perf_counter()
             try:
-                value, report = self._decoder.decode(kind, str(sample.encoding), sample.payload.to_bytes())
+                value, report = self._decoder.decode(kind, encoding, payload)
                 self._accept(kind, value, report, t_recv)
             except Exception as exc:  # noqa: BLE001 - a callback must never raise into Zenoh
                 line = self.counts.count_internal_error(kind, one_line(exc))
@@ -333,18 +335,18 @@ class Daemon:
         est = self.estimator
         nav = self.nav
         if kind == zio.DEVICE_POSE:
-            pose = DevicePose(v.stamp, v.frame_id, poses.matrix_from_tq(v.translation, v.quat_xyzw), event)
+            pose = DevicePose(v.stamp, v.frame_id, poses.matrix_from_tq(v.translation, v.quat_xyzw), event, v.stamp_ns)
             if self._covered is not None and (self._held or not self._call("covered", self._covered, v.stamp)):
                 self._held.append((pose, item.t_recv))  # answered by _release_held, in order
                 return False
             return self._answer(pose, item.t_recv)
         elif kind == zio.JOINT_STATES:
-            self._call("on_joints", est.on_joints, JointSample(v.stamp, v.names, v.positions, event))
+            self._call("on_joints", est.on_joints, JointSample(v.stamp, v.names, v.positions, event, v.stamp_ns))
             if nav is not None:
                 self._publish_nav(self._nav_call("on_robot_time", nav.on_robot_time, v.stamp))
         elif kind == zio.ODOM:
             odom = OdomSample(v.stamp, v.frame_id, v.child_frame_id, poses.matrix_from_tq(v.translation, v.quat_xyzw),
-                              event)
+                              event, v.stamp_ns)
             self._call("on_odom", est.on_odom, odom)
             if nav is not None:
                 self._publish_nav(self._nav_call("on_odom", nav.on_odom, odom))
@@ -468,7 +470,7 @@ class Daemon:
         answer = self._call("on_device_pose", self.estimator.on_device_pose, pose)
         if answer is None:
             return False
-        changed = self._publish_footprint(answer, t_recv)
+        changed = self._publish_footprint(answer, t_recv, pose)
         if self.nav is not None:  # after the footprint went out: its latency is not the map's
             self._publish_nav(self._nav_call("on_footprint", self.nav.on_footprint, answer, pose.event))
         return changed
@@ -491,17 +493,21 @@ class Daemon:
             changed |= self._answer(pose, t_recv)
         return changed
 
-    def _publish_footprint(self, answer: FootprintEstimate, t_recv: float) -> bool:
+    def _publish_footprint(self, answer: FootprintEstimate, t_recv: float, pose: DevicePose) -> bool:
         try:
             map_T_footprint = np.asarray(answer.map_T_footprint, dtype=float)
             cov = np.asarray(answer.covariance_ros, dtype=float).reshape(6, 6)
             if not (np.isfinite(map_T_footprint).all() and np.isfinite(cov).all()):
                 raise ValueError("map_T_footprint or its covariance not finite")
             t, q = poses.tq_from_matrix(map_T_footprint)
-            payload = msgs.encode_pose_with_covariance(answer.stamp, answer.frame_id, t, q, cov)
+            stamp_ns = answer.stamp_ns
+            if stamp_ns is None and answer.stamp == pose.stamp:
+                stamp_ns = pose.stamp_ns  # the answer to this pose: its exact stamp
+            payload = msgs.encode_pose_with_covariance(answer.stamp, answer.frame_id, t, q, cov, stamp_ns=stamp_ns)
         except Exception as exc:  # noqa: BLE001 - a bad answer is the estimator's error
             self.counts.count_estimator_error("on_device_pose", f"on_device_pose: bad answer: {exc}")
             return False
+        assert self.footprint_pub is not None
         self.footprint_pub.put(payload)
         latency = time.perf_counter() - t_recv
         with self._lock:
@@ -565,7 +571,8 @@ class Daemon:
         with self._lock:
             self.counts.outputs[zio.STATUS] += 1
         status = self.status()
-        self.status_pub.put(json.dumps(status, separators=(",", ":")).encode())
+        assert self.wire is not None and self.status_pub is not None
+        self.status_pub.put(self.wire.encode_status(json.dumps(status, separators=(",", ":"))))
         return status
 
     def take_pending_state(self) -> tuple[dict[str, Any], dict[str, Any] | None] | None:
@@ -696,7 +703,12 @@ def _serve(config: Config, estimator: Estimator, keys: zio.Keys, path: Path | No
         daemon.restore_state()
         daemon.declare()
         daemon.start_worker()
-        log.info("slamcal daemon up on %s/** (%s)", keys.prefix, type(estimator).__name__)
+        if config.ros.profile == ros.SLAMCAL:
+            log.info("slamcal daemon up on %s/** (%s)", keys.prefix, type(estimator).__name__)
+        else:
+            log.info("slamcal daemon up: ROS 2 profile %s, node %s, domain %d (%s)", config.ros.profile,
+                     ros.fully_qualified(config.ros.namespace, ros.NODE), config.ros.domain_id,
+                     type(estimator).__name__)
         if ready is not None:
             ready.set()
         period = config.daemon
