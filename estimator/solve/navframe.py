@@ -1201,7 +1201,7 @@ class NavFrame:
                 "level": seg.level_source, "anchored_by": seg.anchored_by,
             }
         if last is not None:
-            out["pose"] = {"x": last.T[0], "y": last.T[1], "yaw": last.T[2],
+            out["pose"] = {"stamp": last.u, "x": last.T[0], "y": last.T[1], "yaw": last.T[2],
                            "std": {"x": math.sqrt(max(last.C[0, 0], 0.0)), "y": math.sqrt(max(last.C[1, 1], 0.0)),
                                    "yaw": math.sqrt(max(last.C[2, 2], 0.0))}}
         return out

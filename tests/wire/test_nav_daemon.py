@@ -312,8 +312,9 @@ def test_mutated_initial_poses_never_take_the_daemon_down(config, tmp_path):
             robot.send(client, 20.4, 20.8)
             initial.put(initial_pose_payload(20.78, robot.truth(20.78)), encoding=enc)
             robot.send(client, 20.8, 21.4)
+            # (the status' nav block is the localizer's report of its last health call: wait for one after)
             status = client.status_where(lambda s: s["inputs"]["initialpose"]["received"] == 601
-                                         and s["queue_depth"] == 0, timeout=20.0)
+                                         and s["nav"].get("pose", {}).get("stamp", 0) > 21.2, timeout=20.0)
         finally:
             client.close()
     counts = status["inputs"]["initialpose"]
@@ -323,5 +324,5 @@ def test_mutated_initial_poses_never_take_the_daemon_down(config, tmp_path):
     assert status["nav"]["tracking"] == "ok" and status["health"]["state"] == "ok"
     # The last (good) one anchors the map: the pose now is the truth.
     p = status["nav"]["pose"]
-    truth = robot.truth(21.38)
-    assert math.hypot(p["x"] - truth[0], p["y"] - truth[1]) < 0.01
+    truth = robot.truth(p["stamp"])
+    assert math.hypot(p["x"] - truth[0], p["y"] - truth[1]) < 0.01, (p, truth)
