@@ -262,6 +262,18 @@ class OnlineEstimator(PassThroughEstimator):
             self.clock.restart("joints")
         self.clock.add_joints(float(joints.stamp), self._latest)
 
+    def on_map_segment(self, segment: int) -> None:
+        """The device's map changed (a navigation map decided it, e.g. after a tracking loss).
+
+        The floor held becomes that map's (the base class); the device's rotations start over for the
+        online timing (the turn between two maps is no motion), and no motion factor spans the change.
+        """
+        changed = int(segment) != self._map_segment
+        super().on_map_segment(segment)
+        if changed:
+            self.clock.restart("device", clock_reset=False)
+            self._segment += 1
+
     # ------------------------------------------------------------------ inputs
 
     def on_odom(self, odom: OdomSample) -> None:

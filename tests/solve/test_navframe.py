@@ -504,3 +504,23 @@ def test_the_estimators_floor_is_per_map_segment(tmp_path) -> None:
     assert est._floor == [0.0, 1.0, 0.0, 1.2]
     est.on_map_segment(1)
     assert est._floor == [0.0, 1.0, 0.0, 0.4]
+
+
+def test_the_online_estimator_takes_the_floor_of_the_map_it_is_in() -> None:
+    from estimator.config import RobotConfig
+    from estimator.core.interface import FloorSample
+    from estimator.solve.online import OnlineEstimator
+    from tests.support.paths import ROOT
+
+    config = Config(robot=RobotConfig(urdf=ROOT / "config" / "robots" / "rover.urdf", mount_frame="pan_tilt_head",
+                                      footprint_frame="base_footprint"))
+    est = OnlineEstimator(config, background=False)
+    est.on_floor(FloorSample(1.0, np.array([0.0, 1.0, 0.0, 1.2])))
+    assert est.floor_plane() is not None and est.floor_plane()[3] == pytest.approx(1.2)
+    est.on_map_segment(1)  # a new device map: its floor is not known yet, the old one does not hold
+    assert est.floor_plane() is None and est.health()["floor"] is None
+    est.on_floor(FloorSample(2.0, np.array([0.0, 1.0, 0.0, 0.4])))
+    assert est.floor_plane()[3] == pytest.approx(0.4)
+    est.on_map_segment(0)
+    assert est.floor_plane()[3] == pytest.approx(1.2)
+    est.close()
