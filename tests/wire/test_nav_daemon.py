@@ -326,3 +326,38 @@ def test_mutated_initial_poses_never_take_the_daemon_down(config, tmp_path):
     p = status["nav"]["pose"]
     truth = robot.truth(p["stamp"])
     assert math.hypot(p["x"] - truth[0], p["y"] - truth[1]) < 0.01, (p, truth)
+
+
+def test_tf_and_pose_on_the_bridge_profile(tmp_path):
+    """Under ``ros.profile: bridge`` the navigation streams are ROS topics: ``/robot1/tf``, ``/robot1/pose``."""
+    data = {
+        "robot": {"urdf": str(ROOT / "config" / "robots" / "rover.urdf"), "mount_frame": "pan_tilt_head",
+                  "footprint_frame": "base_footprint"},
+        "daemon": {"status_period": 0.1},
+        "ros": {"profile": "bridge", "namespace": "robot1"},
+        "zenoh": {"multicast_scouting": False},
+    }
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump(data))
+    config = Config.from_yaml(path)
+    robot = Robot(config)
+    bridge_keys = zio.Keys("robot1")  # the bridge's keys of /robot1/odom, /robot1/tf, ...: the same names
+    with start(config, tmp_path) as (endpoint, _, box):
+        client = Client(endpoint, bridge_keys)
+        listener = Listener(client.session, bridge_keys)
+        initial = client.session.declare_publisher(bridge_keys.initialpose)
+        try:
+            robot.send(client, 20.0, 20.5)
+            initial.put(initial_pose_payload(20.48, robot.truth(20.48)),
+                        encoding=zio.cdr_encoding(msgs.POSE_WITH_COVARIANCE))
+            robot.send(client, 20.5, 21.5)
+            time.sleep(0.3)
+        finally:
+            listener.close()
+            client.close()
+    mo = [v for _, v in listener.map_odom() if v.stamp > 21.0 + 0.5]
+    assert mo, "no map -> odom on robot1/tf"
+    T = nf.planar(poses.from_tq(mo[-1].translation, mo[-1].quat_xyzw))
+    assert math.hypot(T[0] - nf.planar(MAP_T_ODOM)[0], T[1] - nf.planar(MAP_T_ODOM)[1]) < 2e-3
+    assert listener.poses and listener.poses[-1].header.frame_id == "map"
+    assert box["report"].outputs["tf"] > 0 and box["report"].inputs["initialpose"]["accepted"] == 1
