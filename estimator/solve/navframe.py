@@ -102,6 +102,7 @@ MIN_VARIANCE = 1e-10  # m^2, rad^2: initial-pose variances below this are taken 
 SAME_MAP_CHI2 = 16.27  # 3-dof chi-square at 0.999: farther from the odometry prediction is another map
 SAME_MAP_DISTANCE = 0.05  # m: ... unless this close (model slack)
 SAME_MAP_ANGLE = 0.02  # rad
+MAX_HELD_FLOORS = 1000  # floor messages kept for the map the device comes back in (the first ones)
 LOST_WALL = 1.0  # s without a device pose by the wall clock (robot clock silent too): tracking lost
 DEFER_LIMIT = 0.5  # s of robot time a map -> odom may wait for odometry covering its stamp
 RESTART_ODOM_SLACK = 0.1  # s: after a restart, odometry from this soon after a footprint tells where the robot went
@@ -770,7 +771,8 @@ class NavFrame:
         if not (np.all(np.isfinite(coef)) and np.linalg.norm(coef[:3]) > 1e-9):
             return True
         if self.lost or (self._last is None and self._restored_last is not None):
-            self._held_floors.append(floor)
+            if len(self._held_floors) < MAX_HELD_FLOORS:
+                self._held_floors.append(floor)
             return False
         if self._last is None:
             self._early_floors.append(coef)  # given to the first footprint's segment
