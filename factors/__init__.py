@@ -6,7 +6,7 @@ closed-form solvers. Frames: `X = mount_T_device`; tangent order
 Nothing here reads files, YAML or Zenoh.
 """
 
-from ._lie import tangent_basis
+from ._lie import min_rotation_batch, normalize_plane, tangent_basis
 from .closed_form import (
     ClosedFormDiagnostics,
     HeightFit,
@@ -36,8 +36,10 @@ __all__ = [
     "handeye_factor",
     "handeye_factor2",
     "height_from_floor",
+    "min_rotation_batch",
     "motion_covariance",
     "motion_noise",
+    "normalize_plane",
     "rotation_from_axes",
     "tangent_basis",
     "translation_direction_pairs",

@@ -25,7 +25,10 @@ one run:
     and at its end.
 
 Both peers and the daemon share this process (and its GIL): the bare hop
-pays the same, so the ratio is what the daemon adds.
+pays the same, so the ratio is what the daemon adds. The daemon runs with
+its navigation map (``<prefix>/tf`` re-sent at ``nav.tf_rate``, ``/pose``),
+as ``slamcal run`` does; ``--no-nav`` leaves it out (the same run without it,
+for the ratio).
 
 With ``--ros-profile bridge|rmw_zenoh`` the daemon and the peers use that
 profile's keys (under rmw_zenoh: graph tokens, and the 33-byte attachment on
@@ -40,7 +43,7 @@ control: what any one more subscriber costs) and with neither, in turn
 dashboard hears the slamcal profile's keys: ``--ros-profile slamcal`` only.)
 
 Usage: python scripts/bench_daemon.py [--duration 3600] [--via daemon|estimator] [--rate 20]
-       [--poses 600] [--pace 30] [--seed 0] [--out DIR] [--ros-profile slamcal|bridge|rmw_zenoh]
+       [--poses 600] [--pace 30] [--seed 0] [--out DIR] [--ros-profile slamcal|bridge|rmw_zenoh] [--no-nav]
        [--dashboard [--dashboard-rounds 3]]
 """
 
@@ -81,9 +84,11 @@ from estimator.wire import daemon as dm
 from estimator.wire import replay as zt
 from estimator.wire import ros
 from estimator.wire import zenoh_io as zio
+from estimator.wire.run import make_localizer
 
 WINDOW = 600.0  # s of session time compared at each end of (b)
 WARMUP = 20  # round trips of (a) not counted (routes and caches settle)
+NAV = True  # the daemon runs its navigation map (--no-nav: without)
 
 
 def rss_mb() -> float:
@@ -173,8 +178,9 @@ class DaemonRun:
 
     def _target(self) -> None:
         try:
+            nav = make_localizer(self.config) if NAV else None
             self.box["report"] = dm.run_daemon(self.config, self.estimator, listen=[self.endpoint], state_file="",
-                                               stop_event=self._stop, ready=self._ready)
+                                               stop_event=self._stop, ready=self._ready, nav=nav)
         except BaseException as exc:  # noqa: BLE001 - handed to the caller
             self.box["error"] = exc
             self._ready.set()
@@ -555,6 +561,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="folder for the sessions (default: a temp folder)")
     parser.add_argument("--ros-profile", choices=ros.PROFILES, default="slamcal",
                         help="the keys the daemon and the peers use (default slamcal)")
+    parser.add_argument("--no-nav", action="store_true",
+                        help="the daemon without its navigation map (<prefix>/tf, /pose): for the ratio")
     parser.add_argument("--dashboard", action="store_true",
                         help="(a) also with a slamcal dashboard attached, alternately with and without")
     parser.add_argument("--dashboard-rounds", type=int, default=3, metavar="N",
@@ -569,8 +577,10 @@ def main(argv: list[str] | None = None) -> int:
         return bare_subscriber(*args.bare_subscriber)
     if args.dashboard and args.ros_profile != "slamcal":
         parser.error("--dashboard: the dashboard hears the slamcal profile's keys; use --ros-profile slamcal")
-    global PROFILE
+    global PROFILE, NAV
     PROFILE = args.ros_profile
+    NAV = not args.no_nav
+    print(f"daemon {'with' if NAV else 'without'} its navigation map (<prefix>/tf at nav.tf_rate, /pose)")
     out = args.out or Path(tempfile.mkdtemp(prefix="slamcal-bench-daemon-"))
     rss_process = rss_mb()
 
