@@ -1,4 +1,4 @@
-"""The timing search's screening: a fit stopped after a few iterations and resumed ends where one uninterrupted fit does."""
+"""The timing search's screening: a fit stopped after a few iterations, then resumed, ends where one whole fit does."""
 
 from __future__ import annotations
 
