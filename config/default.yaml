@@ -30,6 +30,9 @@ noise:                         # 1-sigma input noise
   joint_position: 0.0005       # rad (m for prismatic joints), per encoder reading
   odom_translation: 0.002      # m, per relative odometry motion
   odom_rotation: 0.002         # rad, per relative odometry motion
+  odom_distance_drift: 0.02    # fraction of the distance driven: wheel odometry's scale error, 1 sigma (how far
+                               #   odometry alone may carry the robot off while the device is lost)
+  odom_turn_drift: 0.03        # fraction of the angle turned: likewise for turning
   floor_distance: 0.005        # m, footprint origin to the floor plane
   floor_angle: 0.005           # rad, footprint z axis to the floor normal
   motion_drift: 0.0            # fraction of a motion's length and angle added as 1 sigma (tracking drift, VIO)
@@ -81,6 +84,9 @@ zenoh:
   connect: []                  # endpoints to connect to, e.g. tcp/127.0.0.1:7447 (--connect adds)
   listen: []                   # endpoints to listen on (--listen adds)
   multicast_scouting: true     # find peers on the LAN by multicast
+  config_file: null            # a Zenoh JSON5 config (TLS, authentication, access control...) loaded first, the
+                               #   keys above on top (a mode or scouting other than the default, endpoints added);
+                               #   relative to this file; --zenoh-config overrides it. Its contents are never logged
 
 nav:                           # the navigation outputs (<prefix>/tf, <prefix>/pose)
   map_frame: map               # the navigation map frame's name (z up, the floor at z = 0); the device's own map is
@@ -91,8 +97,23 @@ nav:                           # the navigation outputs (<prefix>/tf, <prefix>/p
 
 ros:                           # ROS 2 on Zenoh
   profile: slamcal             # slamcal (<prefix>/... keys), bridge (zenoh-bridge-ros2dds keys) or rmw_zenoh
-  namespace: ""                # ROS namespace of slamcal's topics (bridge, rmw_zenoh)
-  domain_id: 0                 # ROS_DOMAIN_ID (rmw_zenoh)
+                               #   (ROS 2's Zenoh middleware: its keys, liveliness tokens and attachments);
+                               #   --ros-profile overrides it
+  namespace: ""                # ROS namespace of slamcal's topics and of its node `slamcal` (bridge, rmw_zenoh)
+  domain_id: 0                 # ROS_DOMAIN_ID (rmw_zenoh), 0 to 232
+  topics:                      # the ROS topic of each stream, under the namespace (bridge, rmw_zenoh)
+    device_pose: /device/pose          # in: geometry_msgs/msg/PoseStamped
+    joint_states: /joint_states        # in: sensor_msgs/msg/JointState
+    odom: /odom                        # in: nav_msgs/msg/Odometry
+    floor: /floor                      # in: shape_msgs/msg/Plane
+    initialpose: /initialpose          # in: geometry_msgs/msg/PoseWithCovarianceStamped
+    device_points: /device/points      # in: sensor_msgs/msg/PointCloud2
+    footprint_pose: /footprint/pose    # out: geometry_msgs/msg/PoseWithCovarianceStamped
+    pose: /pose                        # out: geometry_msgs/msg/PoseWithCovarianceStamped, transient local
+    tf: /tf                            # out: tf2_msgs/msg/TFMessage
+    map: /map                          # out: nav_msgs/msg/OccupancyGrid, transient local
+    calibration: /slamcal/calibration  # out: geometry_msgs/msg/PoseWithCovarianceStamped, transient local
+    status: /slamcal/status            # out: std_msgs/msg/String (the status JSON)
 
 capture:                       # guided capture (slamcal capture)
   target:                      # stop when every parameter's 1 sigma is at most this

@@ -45,13 +45,15 @@ from estimator.core.events import DROPPED, Event, Reason
 from estimator.core.kinematics import RobotModel
 from estimator.core.samples import InputReport, Samples
 from estimator.errors import SessionError
+from estimator.io import cdrbatch, validate
 from estimator.io import messages as msgs
-from estimator.io import validate
 from estimator.io.messages import JointValue, PoseValue
 
 log = logging.getLogger(__name__)
 
 Deserializer = Callable[[bytes, str], object]  # (raw bytes, message type) -> message
+
+INITIAL_POSE_TOPIC = "/initialpose"  # the navigation map's anchor (RViz's "2D Pose Estimate"), optional
 
 # What a damaged payload can make rosbags' deserialisers (CDR, ROS 1) raise.
 _DECODE_ERRORS = (SerdeError, struct.error, ValueError, IndexError, KeyError, TypeError,
@@ -106,7 +108,8 @@ class SessionStreams:
 
 
 def read_session(path: str | Path, config: Config, robot: RobotModel | None = None,
-                 time_offset: float | None = None, joint_latency: float | None = None) -> Samples:
+                 time_offset: float | None = None, joint_latency: float | None = None, *,
+                 batched: bool = True) -> Samples:
     """Validated, time-aligned samples from a session file.
 
     Args:
@@ -118,6 +121,8 @@ def read_session(path: str | Path, config: Config, robot: RobotModel | None = No
             ``time_offset``); None: ``config.time.offset``.
         joint_latency: how long joint states lag the real joints [s]
             (calib.yaml's ``joint_latency``); None: ``config.time.joint_latency``.
+        batched: decode CDR streams per layout group (``io.cdrbatch``); False:
+            rosbags per message (the same result, slower).
 
     Returns:
         One sample per accepted device pose; ``report`` holds every rejection.
@@ -126,12 +131,15 @@ def read_session(path: str | Path, config: Config, robot: RobotModel | None = No
         SessionError: the path is missing or not a readable bag, or it yields
             no usable device pose.
     """
-    streams = read_streams(path, config, robot)
+    streams = read_streams(path, config, robot, batched=batched)
     return align(streams, config, time_offset, joint_latency)
 
 
-def read_streams(path: str | Path, config: Config, robot: RobotModel | None = None) -> SessionStreams:
+def read_streams(path: str | Path, config: Config, robot: RobotModel | None = None, *,
+                 batched: bool = True) -> SessionStreams:
     """Decode, validate, sort and de-duplicate a session's streams (no alignment yet).
+
+    ``batched``: see ``read_session``.
 
     Raises:
         SessionError: the path is missing or not a readable bag, it has no
@@ -144,7 +152,7 @@ def read_streams(path: str | Path, config: Config, robot: RobotModel | None = No
         robot = RobotModel(config.robot)
     report = InputReport()
     raw, deserialize = _read_raw(path, _wanted(config, robot), report)
-    return _streams(path, raw, deserialize, report, config, robot)
+    return _streams(path, raw, deserialize, report, config, robot, batched)
 
 
 def session_messages(path: str | Path) -> list[tuple[str, str, float, bytes]]:
@@ -210,18 +218,19 @@ def streams_from_messages(messages: list[tuple[str, float, bytes]], config: Conf
     def deserialize(data: bytes, typename: str) -> object:
         return msgs.TYPESTORE.deserialize_cdr(data, typename)
 
+    deserialize.cdr = True  # type: ignore[attr-defined]
     return _streams(Path(name), raw, deserialize, InputReport(), config, robot)
 
 
 def _streams(path: Path, raw: dict[str, _Raw], deserialize: Deserializer, report: InputReport, config: Config,
-             robot: RobotModel | None) -> SessionStreams:
+             robot: RobotModel | None, batched: bool = True) -> SessionStreams:
     """Decoded, validated, ordered streams from the raw messages of each topic."""
     topics = config.topics
     vcfg = config.validation
     lag: dict[str, float] = {}
 
     device_values = _decode(raw[topics.device_pose], topics.device_pose, deserialize, report, msgs.pose_from_msg,
-                            vcfg, log_minus_stamp=lag)
+                            vcfg, log_minus_stamp=lag, batched=batched)
     if not device_values:
         raise SessionError(
             f"{path}: no usable device pose on {topics.device_pose} "
@@ -235,19 +244,19 @@ def _streams(path: Path, raw: dict[str, _Raw], deserialize: Deserializer, report
     if robot is not None:
         known = frozenset(robot.joint_names)
         joint_values = _decode(raw[topics.joint_states], topics.joint_states, deserialize, report,
-                               msgs.joints_from_msg, vcfg, known, log_minus_stamp=lag)
+                               msgs.joints_from_msg, vcfg, known, log_minus_stamp=lag, batched=batched)
         if joint_values:
             joints = _order(joint_values, topics.joint_states, report, vcfg)
         else:
             report.add(topics.joint_states, float("nan"), Reason.NO_MESSAGES,
                        "no usable joint state: every joint keeps its standing pose")
         odom_values = _decode(raw[topics.odom], topics.odom, deserialize, report, msgs.pose_from_msg, vcfg,
-                              log_minus_stamp=lag)
+                              log_minus_stamp=lag, batched=batched)
         if odom_values:
             odom = _order(odom_values, topics.odom, report, vcfg)
     else:
         mount_values = _decode(raw[topics.mount_pose], topics.mount_pose, deserialize, report, msgs.pose_from_msg,
-                               vcfg, log_minus_stamp=lag)
+                               vcfg, log_minus_stamp=lag, batched=batched)
         if not mount_values:
             raise SessionError(
                 f"{path}: the config has no robot.urdf and the session has no usable "
@@ -349,7 +358,9 @@ def align(streams: SessionStreams, config: Config, time_offset: float | None = N
     segment = _segments(keep, breaks, idx)
     map_segment = _map_segments(device.verdicts, idx)
     frames = collections.Counter(device.values[i].frame_id for i in idx if device.values[i].frame_id)
+    exact = [device.values[i].stamp_ns for i in idx]
     samples = Samples(
+        stamps_ns=None if any(s is None for s in exact) else np.array(exact, dtype=np.int64),
         stamps=at,
         map_T_device=map_T_device,
         odom_T_mount=odom_T_mount,
@@ -393,6 +404,48 @@ def _why(report: InputReport) -> str:
     return "; input problems: " + ", ".join(f"{r} {k}" for r, k in sorted(totals.items()))
 
 
+@dataclass(frozen=True)
+class InitialPoseValue:
+    """One validated ``/initialpose`` of a session: stamp on the robot clock [s], the pose, its covariance."""
+
+    stamp: float
+    frame_id: str
+    map_T_footprint: np.ndarray  # (4, 4)
+    covariance_ros: np.ndarray  # (6, 6) ROS order, map axes
+
+
+def read_initial_poses(path: str | Path, config: Config,
+                       report: InputReport | None = None) -> list[InitialPoseValue]:
+    """The session's ``/initialpose`` messages (none: []), checked as the daemon checks them, sorted by stamp.
+
+    Their frame must be the navigation map's (``nav.map_frame``); rejections go to ``report``.
+
+    Raises:
+        SessionError: the path is missing or not a readable bag.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise SessionError(f"session not found: {path}")
+    report = report if report is not None else InputReport()
+    raw, deserialize = _read_raw(path, {INITIAL_POSE_TOPIC: msgs.POSE_WITH_COVARIANCE}, report)
+    out = []
+    for log_time, data, _conn in raw[INITIAL_POSE_TOPIC].items:
+        try:
+            msg = deserialize(data, msgs.POSE_WITH_COVARIANCE)
+            value, cov = msgs.pose_from_msg(msg), msgs.covariance_from_msg(msg)
+        except _DECODE_ERRORS as exc:
+            report.add(INITIAL_POSE_TOPIC, log_time, Reason.MALFORMED,
+                       f"not a valid {msgs.POSE_WITH_COVARIANCE} ({type(exc).__name__})")
+            continue
+        checked = validate.check_initial_pose(value, cov, INITIAL_POSE_TOPIC, report, config.validation,
+                                              config.nav.map_frame)
+        if checked is not None:
+            pose, cov = checked
+            out.append(InitialPoseValue(pose.stamp, pose.frame_id, poses.matrix_from_tq(pose.translation,
+                                                                                           pose.quat_xyzw), cov))
+    return sorted(out, key=lambda p: p.stamp)
+
+
 def _read_raw(path: Path, wanted: dict[str, str], report: InputReport) -> tuple[dict[str, _Raw], Deserializer]:
     """Every message of the wanted topics, raw, plus the deserialiser of the bag's format.
 
@@ -426,6 +479,8 @@ def _read_raw(path: Path, wanted: dict[str, str], report: InputReport) -> tuple[
     if is2:
         def deserialize(data: bytes, typename: str) -> object:
             return typestore.deserialize_cdr(data, typename)
+
+        deserialize.cdr = True  # type: ignore[attr-defined]
     else:
         def deserialize(data: bytes, typename: str) -> object:
             return typestore.deserialize_ros1(data, typename)
@@ -434,8 +489,12 @@ def _read_raw(path: Path, wanted: dict[str, str], report: InputReport) -> tuple[
 
 def _decode(raw: _Raw, topic: str, deserialize: Deserializer, report: InputReport,
             convert: Callable[[object], PoseValue | JointValue], vcfg: ValidationConfig,
-            known: frozenset[str] | None = None, log_minus_stamp: dict[str, float] | None = None) -> list:
+            known: frozenset[str] | None = None, log_minus_stamp: dict[str, float] | None = None,
+            batched: bool = True) -> list:
     """Decoded, validated values of a topic in arrival order; failures counted.
+
+    ``batched``: CDR payloads decoded per layout group (``io.cdrbatch``),
+    rosbags' per-message decoder for the rest; False: all per message.
 
     ``log_minus_stamp`` (when given) receives the median of bag log time minus
     header stamp over the accepted values, under the topic.
@@ -445,9 +504,13 @@ def _decode(raw: _Raw, topic: str, deserialize: Deserializer, report: InputRepor
     is_joint = raw.expected == msgs.JOINT_STATE
     check_pose = validate.check_pose
     check_joints = validate.check_joints
-    for log_time, data, _conn in raw.items:
+    batch: list = [None] * len(raw.items)
+    if getattr(deserialize, "cdr", False) and batched:
+        batch = cdrbatch.decode_batch([data for _, data, _ in raw.items], raw.expected, deserialize)
+    for (log_time, data, _conn), value in zip(raw.items, batch, strict=True):
         try:
-            value = convert(deserialize(data, raw.expected))
+            if value is None:
+                value = convert(deserialize(data, raw.expected))
         except _DECODE_ERRORS as exc:
             report.add(topic, log_time, Reason.MALFORMED,
                        f"not a valid {raw.expected} ({type(exc).__name__}: {' '.join(str(exc).split())[:80]})")

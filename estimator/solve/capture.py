@@ -359,6 +359,8 @@ class Capture:
             "score": float(score(info_of(np.diag(np.where(np.isfinite(sigma), sigma, 1e3) ** 2)), self.goal,
                                  {PARAMETERS.index(p) for p in blind})),
         }
+        obs = dict(cheap.calibration.observability) if cheap is not None else {p: "unobservable" for p in PARAMETERS}
+        out["observability"] = {p: ("unobservable" if p in blind else obs.get(p, "unobservable")) for p in PARAMETERS}
         if cheap is not None:
             X = cheap.calibration.mount_T_device
             q = X.rotation().toQuaternion()

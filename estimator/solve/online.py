@@ -262,6 +262,18 @@ class OnlineEstimator(PassThroughEstimator):
             self.clock.restart("joints")
         self.clock.add_joints(float(joints.stamp), self._latest)
 
+    def on_map_segment(self, segment: int) -> None:
+        """The device's map changed (a navigation map decided it, e.g. after a tracking loss).
+
+        The floor held becomes that map's (the base class); the device's rotations start over for the
+        online timing (the turn between two maps is no motion), and no motion factor spans the change.
+        """
+        changed = int(segment) != self._map_segment
+        super().on_map_segment(segment)
+        if changed:
+            self.clock.restart("device", clock_reset=False)
+            self._segment += 1
+
     # ------------------------------------------------------------------ inputs
 
     def on_odom(self, odom: OdomSample) -> None:
@@ -343,7 +355,8 @@ class OnlineEstimator(PassThroughEstimator):
         T, cov = g.footprint_one(map_T_device, F, est.X_inv, est.mount_cov, self.noise,
                                  terms if self.adjust else None, rate)
         changed = self._calibration_changed(est)
-        return FootprintEstimate(stamp, self._frame, T, cov, changed)
+        return FootprintEstimate(stamp, self._frame, T, cov, changed, stamp_ns=pose.stamp_ns,
+                                 robot_stamp=stamp - self.shifts.odom_at(stamp))
 
     def footprint(
         self, map_T_device: np.ndarray, footprint_T_mount: np.ndarray, floor: np.ndarray | None,

@@ -4,7 +4,11 @@ A bag's messages (rosbag2 MCAP or SQLite3, ROS 1) are published on the
 interface's keys (the interface reference, docs/interface.md): raw CDR bytes,
 encoding ``application/cdr;<type>``, in log-time order. The config's topic
 names map to the input keys, any other topic ``/a/b`` to ``<prefix>/a/b``;
-the daemon's outputs are skipped unless asked for.
+the daemon's outputs are skipped unless asked for. Under the ``bridge`` and
+``rmw_zenoh`` profiles (``ros.profile``) each topic goes to its ROS topic
+(slamcal's streams to ``ros.topics``, any other under ``ros.namespace``), as
+a ROS node ``slamcal_replay`` would publish it under rmw_zenoh (graph tokens,
+an attachment on every sample; ``wire.ros``).
 """
 
 from __future__ import annotations
@@ -22,9 +26,10 @@ from typing import Any
 import zenoh
 from rosbags.highlevel import AnyReader
 
-from estimator.config import TopicsConfig
+from estimator.config import RosConfig, TopicsConfig
 from estimator.errors import ConfigError, SessionError
 from estimator.io import messages as msgs
+from estimator.wire import ros as rosw
 from estimator.wire import zenoh_io as zio
 from estimator.wire.common import (
     add_common_arguments,
@@ -41,9 +46,10 @@ log = logging.getLogger(__name__)
 class ReplayResult:
     """What a replay published."""
 
-    counts: dict[str, int] = field(default_factory=dict)  # relative key -> messages
+    counts: dict[str, int] = field(default_factory=dict)  # relative key (ROS profiles: ROS topic) -> messages
     skipped: dict[str, int] = field(default_factory=dict)  # topic -> messages not published
     duration: float = 0.0  # s of wall time spent publishing
+    flushed: float = 0.0  # s waited after the last message for the transmit queues to drain
     matched: bool = True  # every publisher had a subscriber before the first message
 
 
@@ -59,6 +65,7 @@ def replay(
     wait_subscribers: float = 0.0,
     stop: threading.Event | None = None,
     progress_period: float = 5.0,
+    ros: RosConfig | None = None,
 ) -> ReplayResult:
     """Publish a session's messages on their keys with the session's timing.
 
@@ -76,6 +83,7 @@ def replay(
             subscriber before starting.
         stop: set to end early.
         progress_period: log progress (messages sent, session time reached) at most this often [s].
+        ros: the ``ros`` config section: its profile names the keys (default: the slamcal profile).
 
     Raises:
         SessionError: the session cannot be read.
@@ -91,10 +99,13 @@ def replay(
         reader.open()
     except Exception as exc:  # noqa: BLE001 - rosbags raises many kinds
         raise SessionError(f"{path}: cannot read the session: {' '.join(str(exc).split())[:200]}") from None
-    publishers: dict[str, zenoh.Publisher] = {}
+    publishers: dict[str, Any] = {}  # key -> zenoh.Publisher (slamcal profile) or wire.ros.Outlet
+    wire = None
+    if ros is not None and ros.profile != rosw.SLAMCAL:
+        wire = rosw.Wire(zsession, keys, ros, node="slamcal_replay", topics=topics)
     try:
         conns = []
-        # (topic, type) -> (publisher, encoding, key)
+        # (topic, type) -> (publisher, encoding for a second type on its key, name in the counts)
         routes: dict[tuple[str, str], tuple[Any, zenoh.Encoding | None, str]] = {}
         for conn in reader.connections:
             relative = zio.topic_to_relative(conn.topic, topics)
@@ -106,22 +117,29 @@ def replay(
                 continue
             conns.append(conn)
             encoding: zenoh.Encoding | None = None
-            if relative not in publishers:
-                publishers[relative] = zsession.declare_publisher(
-                    keys.key(relative),
-                    encoding=zio.cdr_encoding(conn.msgtype),
-                    congestion_control=zenoh.CongestionControl.BLOCK,
-                    reliability=zenoh.Reliability.RELIABLE,
-                )
-            elif str(publishers[relative].encoding) != str(zio.cdr_encoding(conn.msgtype)):
+            if wire is None:
+                name = key = relative
+                if key not in publishers:
+                    publishers[key] = zsession.declare_publisher(
+                        keys.key(relative),
+                        encoding=zio.cdr_encoding(conn.msgtype),
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                        reliability=zenoh.Reliability.RELIABLE,
+                    )
+            else:
+                name = wire.ros_topic_of(conn.topic)
+                key = wire.topic_key(name, conn.msgtype)
+                if key not in publishers:
+                    publishers[key] = wire.topic_publisher(name, conn.msgtype)
+            if str(publishers[key].encoding) != str(zio.cdr_encoding(conn.msgtype)):
                 encoding = zio.cdr_encoding(conn.msgtype)  # a second type on the same key
-            routes[(conn.topic, conn.msgtype)] = (publishers[relative], encoding, relative)
+            routes[(conn.topic, conn.msgtype)] = (publishers[key], encoding, name)
         if wait_subscribers > 0 and publishers:
             result.matched = _wait_matching(publishers.values(), wait_subscribers, stop)
             if not result.matched:
-                missing = [k for k, p in publishers.items() if not p.matching_status.matching]
+                missing = [k for k, p in publishers.items() if not _matching(p)]
                 log.warning("replay: no subscriber after %.1f s on %s; publishing anyway", wait_subscribers,
-                            ", ".join(keys.key(k) for k in missing))
+                            ", ".join(keys.key(k) if wire is None else k for k in missing))
         if not conns:
             log.warning("replay: %s has no topic to publish", path)
             return result
@@ -130,6 +148,8 @@ def replay(
         last_progress = start_wall
         total = sum(c.msgcount for c in conns)
         sent = 0
+        sent_bytes = 0
+        put_time = 0.0
         for conn, t_ns, raw in reader.messages(connections=conns):
             if stop.is_set():
                 break
@@ -142,33 +162,73 @@ def replay(
                     break
             payload = raw if reader.is2 else reader.typestore.ros1_to_cdr(raw, conn.msgtype)
             pub, encoding, relative = routes[(conn.topic, conn.msgtype)]
+            put_start = time.perf_counter()
             if encoding is None:
                 pub.put(bytes(payload))
             else:
                 pub.put(bytes(payload), encoding=encoding)
+            put_time += time.perf_counter() - put_start
             result.counts[relative] = result.counts.get(relative, 0) + 1
             sent += 1
+            sent_bytes += len(payload)
             now = time.monotonic()
             if now - last_progress >= progress_period:
                 last_progress = now
                 log.info("replay: %d / %d messages, %.1f s of session time", sent, total,
                          (t_ns - first_log) * 1e-9)
         result.duration = time.monotonic() - start_wall
-        log.info("replay: %d messages in %.2f s", sent, result.duration)
+        result.flushed = _flush(sent_bytes, put_time, stop)
+        log.info("replay: %d messages in %.2f s (then %.2f s for the last of them to leave)", sent,
+                 result.duration, result.flushed)
         return result
     finally:
         zio.close_quietly(*publishers.values())
+        if wire is not None:
+            wire.close()
         try:
             reader.close()
         except Exception:  # noqa: BLE001
             pass
 
 
+FLUSH_BYTES = 4 << 20  # bytes that can sit in Zenoh's transmit queues and the socket buffers
+FLUSH_MIN = 0.25  # s
+FLUSH_MAX = 15.0  # s
+
+
+def _flush(sent_bytes: int, put_time: float, stop: threading.Event) -> float:
+    """Wait until what was put last has left, before the publishers and the session close.
+
+    Zenoh has no flush: closing a session drops what its transmit queues
+    still hold. A reliable, blocking publisher's ``put`` waits while the
+    queues are full (in bursts, a batch at a time), so the bytes put per
+    second spent inside ``put`` over the whole replay is the rate at which the
+    queues drain (the slowest subscriber's pace); waiting for ``FLUSH_BYTES``
+    at that rate (at least ``FLUSH_MIN``, at most ``FLUSH_MAX``) lets the tail
+    out. Puts that never waited (a paced replay, fast subscribers) give a
+    high rate, hence the short minimum. Returns the seconds waited.
+    """
+    if sent_bytes == 0:
+        return 0.0
+    rate = sent_bytes / put_time if put_time > 0 else math.inf  # bytes per second of put
+    wait = FLUSH_BYTES / rate
+    wait = min(FLUSH_MAX, max(FLUSH_MIN, wait))
+    start = time.monotonic()
+    stop.wait(wait)
+    return time.monotonic() - start
+
+
+def _matching(publisher: Any) -> bool:
+    if isinstance(publisher, rosw.Outlet):
+        return publisher.matching
+    return bool(publisher.matching_status.matching)
+
+
 def _wait_matching(publishers: Iterable[Any], timeout: float, stop: threading.Event) -> bool:
     publishers = list(publishers)
     deadline = time.monotonic() + timeout
     while True:
-        if all(p.matching_status.matching for p in publishers):
+        if all(_matching(p) for p in publishers):
             return True
         if time.monotonic() >= deadline or stop.wait(0.01):
             return False
@@ -198,12 +258,14 @@ def main(args: argparse.Namespace) -> int:
     zsession = open_from_args(args, config)
     try:
         result = replay(args.session, keys, args.rate, zsession, topics=config.topics, only=args.topics,
-                        include_outputs=args.include_outputs, wait_subscribers=args.wait_subscribers, stop=stop)
+                        include_outputs=args.include_outputs, wait_subscribers=args.wait_subscribers, stop=stop,
+                        ros=config.ros)
     finally:
         zio.close_quietly(zsession)
-    for relative, n in sorted(result.counts.items()):
-        print(f"{keys.key(relative)}: {n}")
-    print(f"total: {sum(result.counts.values())} messages in {result.duration:.2f} s")
+    for name, n in sorted(result.counts.items()):
+        print(f"{keys.key(name) if config.ros.profile == rosw.SLAMCAL else name}: {n}")
+    print(f"total: {sum(result.counts.values())} messages in {result.duration:.2f} s "
+          f"(flushed in {result.flushed:.2f} s)")
     return 0
 
 

@@ -1,7 +1,8 @@
 """``slamcal run``: the daemon with an estimator chosen by name.
 
 The one place the transport layer (``wire``) reaches the solvers
-(``solve``): the daemon itself drives any ``core.interface.Estimator``.
+(``solve``): the daemon itself drives any ``core.interface.Estimator`` and
+``core.interface.Localizer``.
 """
 
 from __future__ import annotations
@@ -14,12 +15,13 @@ from pathlib import Path
 
 from estimator.config import Config
 from estimator.core.calibration import Calibration
-from estimator.core.interface import Estimator
+from estimator.core.interface import Estimator, Localizer
 from estimator.errors import ConfigError
 from estimator.io.calibfile import read_calibration
 from estimator.solve.passthrough import PassThroughEstimator
 from estimator.wire.common import add_common_arguments, config_from_args, install_stop_handlers, keys_from_args
 from estimator.wire.daemon import run_daemon
+from estimator.wire.ros import Profile
 
 ESTIMATORS = ("pass-through", "online")
 
@@ -34,6 +36,13 @@ def make_estimator(kind: str, config: Config, calibration: Calibration | None) -
 
         return OnlineEstimator(config, calibration)
     raise ConfigError(f"--estimator: unknown estimator '{kind}' (known: {', '.join(ESTIMATORS)})")
+
+
+def make_localizer(config: Config) -> Localizer:
+    """The navigation map (``estimator.solve.navframe.NavFrame``): ``<prefix>/tf``, ``/pose``, ``/initialpose``."""
+    from estimator.solve.navframe import NavFrame  # lazy, same layer: GTSAM loads with it
+
+    return NavFrame(config)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -66,15 +75,16 @@ def main(args: argparse.Namespace) -> int:
     calibration = read_calibration(args.calibration) if args.calibration is not None else None
     estimator = make_estimator(args.estimator, config, calibration)
     report = run_daemon(config, estimator, prefix=keys.prefix, connect=args.connect, listen=args.listen,
-                        state_file=args.state_file, stop_event=stop)
+                        state_file=args.state_file, stop_event=stop, nav=make_localizer(config))
+    names = Profile(keys, config.ros)
     for kind, counts in sorted(report.inputs.items()):
-        print(f"{keys.key(kind)}: {counts.get('received', 0)} received, {counts.get('accepted', 0)} accepted, "
+        print(f"{names.name(kind)}: {counts.get('received', 0)} received, {counts.get('accepted', 0)} accepted, "
               f"{counts.get('rejected', 0)} rejected")
     for kind, n in sorted(report.outputs.items()):
-        print(f"{keys.key(kind)}: {n} published")
+        print(f"{names.name(kind)}: {n} published")
     if report.state_file is not None:
         print(f"state: {report.state_file} ({report.state_saves} saves)")
     return 0
 
 
-__all__ = ["ESTIMATORS", "add_arguments", "main", "make_estimator"]
+__all__ = ["ESTIMATORS", "add_arguments", "main", "make_estimator", "make_localizer"]

@@ -74,6 +74,18 @@ field                    meaning
 ``state_file``           the state file, ``state_saves`` (writes so far),
                          ``state_errors``, ``restored`` (state was restored
                          at start)
+``nav``                  the navigation map (null without one): ``tracking``
+                         (``waiting``, ``ok``, ``lost``) and ``lost_for_s``,
+                         ``anchor`` (``first_footprint``: no initial pose,
+                         the first footprint is the origin and heading;
+                         ``initialpose``; ``state (...)``) with
+                         ``anchor_note``, ``frames`` (the parent and child
+                         of ``<prefix>/tf``), ``map_segment`` and
+                         ``map_T_devicemap`` (translation, rotation_xyzw,
+                         std of x, y, yaw, ``level``: ``floor`` or
+                         ``footprints``), ``pose`` (the last, with std),
+                         counts (``relocalizations``, ``same_map_returns``,
+                         ``losses``, ``initial_poses``, ``solves``, ...)
 =======================  ======================================================
 
 ``Counters`` holds the counts (the Zenoh callbacks, the worker and the main
@@ -95,7 +107,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -126,10 +138,13 @@ class Counters:
 
     Args:
         keys: the daemon's keys (the log names the full key).
+        name: what the log calls a stream (default: its full key; under a ROS
+            profile its ROS topic, ``wire.ros.Profile.name``).
     """
 
-    def __init__(self, keys: zio.Keys) -> None:
+    def __init__(self, keys: zio.Keys, name: Callable[[str], str] | None = None) -> None:
         self.keys = keys
+        self.name = name or keys.key
         self.lock = threading.Lock()
         self.received: collections.Counter[str] = collections.Counter()
         self.accepted: collections.Counter[str] = collections.Counter()
@@ -143,6 +158,7 @@ class Counters:
         self.last_footprint_stamp: float | None = None
         self.health: dict[str, Any] = {}
         self.calibration: CalibrationEstimate | None = None
+        self.nav: dict[str, Any] | None = None  # the localizer's health (None: no navigation map)
         self._log_marks: dict[tuple[str, str], tuple[float, int]] = {}  # (key, reason) -> (logged at, count then)
 
     def count_input(self, kind: str, report: InputReport, queued: bool) -> list[LogLine]:
@@ -212,13 +228,13 @@ class Counters:
         if seen is None:
             self._log_marks[mark] = (now, total)
             return ("%s: %s (%s): %s [first of its kind; counted under the status' %s]",
-                    self.keys.key(kind), what, reason, detail or "-", "rejected" if rejected else "notes")
+                    self.name(kind), what, reason, detail or "-", "rejected" if rejected else "notes")
         t_last, n_last = seen
         if now - t_last < LOG_PERIOD:
             return None
         self._log_marks[mark] = (now, total)
         return ("%s: %s (%s): %d more in %.0f s (%d in all); the last: %s",
-                self.keys.key(kind), what, reason, total - n_last, now - t_last, total, detail or "-")
+                self.name(kind), what, reason, total - n_last, now - t_last, total, detail or "-")
 
     def snapshot(self) -> dict[str, Any]:
         """A copy of the counts, as ``StatusSnapshot`` fields."""
@@ -236,6 +252,7 @@ class Counters:
                 health=dict(self.health),
                 calibration=self.calibration,
                 last_footprint_stamp=self.last_footprint_stamp,
+                nav=None if self.nav is None else dict(self.nav),
             )
 
 
@@ -270,6 +287,7 @@ class StatusSnapshot:
         state_saves: writes of the state file so far.
         state_errors: failed writes.
         restored: the state was restored at start.
+        nav: the navigation map's report (``core.interface.Localizer.health``); None without one.
     """
 
     stamp: float
@@ -298,6 +316,7 @@ class StatusSnapshot:
     state_saves: int
     state_errors: int
     restored: bool
+    nav: dict[str, Any] | None = None
 
 
 def by_key(counter: Mapping[tuple[str, str], int]) -> dict[str, dict[str, int]]:
@@ -366,6 +385,7 @@ def build_status(snap: StatusSnapshot) -> dict[str, Any]:
         "state_saves": snap.state_saves,
         "state_errors": snap.state_errors,
         "restored": snap.restored,
+        "nav": snap.nav,
     }, nonfinite_as_none=True)
 
 
