@@ -87,8 +87,13 @@ class _TapRecorder(Recorder):
     def __init__(self, *args: Any, sink: queue.SimpleQueue, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.sink = sink
+        self._last_ns = 0
 
     def _write(self, key: str, payload: bytes, encoding: str, t_ns: int) -> None:
+        # Log times strictly increasing in the order the capture sees the messages (Zenoh's
+        # threads may stamp them out of order): the bag replays in the very same order.
+        t_ns = max(int(t_ns), self._last_ns + 1)
+        self._last_ns = t_ns
         super()._write(key, payload, encoding, t_ns)
         relative = self.keys.relative(key)
         if relative in zio.INPUT_KEYS:
@@ -210,7 +215,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
     parser.add_argument("--out", "-o", type=Path, metavar="DIR", help="folder for session/ and calib.yaml")
     parser.add_argument("--from-session", type=Path, metavar="S", help="replay a recorded session through the capture")
-    parser.add_argument("--command", action="store_true",
+    parser.add_argument("--command", dest="send_commands", action="store_true",
                         help="also send joint motions as trajectory_msgs/JointTrajectory on <prefix>/joint_command")
     parser.add_argument("--plan", action="store_true", help="no robot: which motions determine which parameters")
     floor = parser.add_mutually_exclusive_group()
@@ -251,7 +256,7 @@ def main(args: argparse.Namespace) -> int:
     zsession = open_from_args(args, config)
     try:
         print(f"capture: listening on {keys.all}; guidance on {keys.key(CAPTURE)}", file=sys.stderr)
-        result, _ = live(config, keys, zsession, out, command=args.command, stop=stop, quiet=quiet)
+        result, _ = live(config, keys, zsession, out, command=args.send_commands, stop=stop, quiet=quiet)
     finally:
         zio.close_quietly(zsession)
     return _finish(result, out, print)
