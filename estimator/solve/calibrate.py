@@ -20,6 +20,7 @@ Pipeline (paper Sec. III, then beyond it):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import time
@@ -168,6 +169,67 @@ class Stretches:
     label: np.ndarray
     samples: np.ndarray
     count: int
+
+
+STILL_WINDOW = 0.5  # s: odometry averaged over this to tell a standing base from jitter
+STILL_TRANSLATION = 0.002  # m: a standing base's averaged odometry stays within this ...
+STILL_ROTATION = 0.002  # rad: ... and this
+
+
+def hold_still_odometry(samples: Samples) -> Samples:
+    """The samples with the odometry of each stretch where the base stands still replaced by its mean.
+
+    Wheel odometry of a standing base is one pose, but a generator or a
+    driver may publish it with white noise (jitter of a millimetre or so
+    about a pose that does not move). Left in, the jitter breaks every still
+    stretch (``static_stretches`` wants the base within 2 mm), so no
+    robot-world factor is used, and it enters each sample's ``odom_T_mount``
+    as robot noise the configured joint noise does not hold: the head-only
+    calibration then reports some sigmas several times its errors and others
+    below them. Averaged over ``STILL_WINDOW``, jitter falls well inside
+    ``STILL_TRANSLATION`` / ``STILL_ROTATION`` while a base that moves does
+    not; each run of samples whose averaged odometry stays within those of
+    the run's mean gets that mean. Samples without jitter are returned as they are.
+    """
+    odom = samples.odom_T_footprint
+    n = len(samples)
+    if odom is None or samples.footprint_T_mount is None or n < 3:
+        return samples
+    t = samples.stamps
+    x, y = odom[:, 0, 3], odom[:, 1, 3]
+    yaw = np.unwrap(np.arctan2(odom[:, 1, 0], odom[:, 0, 0]))
+    if np.ptp(x) == 0.0 and np.ptp(y) == 0.0 and np.ptp(yaw) == 0.0:
+        return samples  # the base never moved, nor did its odometry
+    lo = np.searchsorted(t, t - STILL_WINDOW / 2, side="left")
+    hi = np.searchsorted(t, t + STILL_WINDOW / 2, side="right")
+
+    def windowed(v: np.ndarray) -> np.ndarray:
+        c = np.concatenate([[0.0], np.cumsum(v)])
+        return (c[hi] - c[lo]) / (hi - lo)
+
+    mx, my, myaw = windowed(x), windowed(y), windowed(yaw)
+    out = odom.copy()
+    changed = False
+    start = 0
+    while start < n:
+        end = start + 1
+        while (end < n and samples.map_segment[end] == samples.map_segment[start]
+               and math.hypot(mx[end] - mx[start], my[end] - my[start]) <= STILL_TRANSLATION
+               and abs(myaw[end] - myaw[start]) <= STILL_ROTATION):
+            end += 1
+        if t[end - 1] - t[start] >= 2.0 * STILL_WINDOW:
+            sl = slice(start, end)
+            cx, cy, cyaw = float(np.mean(x[sl])), float(np.mean(y[sl])), float(np.mean(yaw[sl]))
+            c, s_ = math.cos(cyaw), math.sin(cyaw)
+            out[sl] = np.eye(4)
+            out[sl, 0, 0], out[sl, 0, 1], out[sl, 1, 0], out[sl, 1, 1] = c, -s_, s_, c
+            out[sl, 0, 3], out[sl, 1, 3] = cx, cy
+            out[sl, 2, 3] = float(np.mean(odom[sl, 2, 3]))
+            changed = True
+        start = end
+    if not changed:
+        return samples
+    return dataclasses.replace(samples, odom_T_footprint=out, odom_T_mount=out @ samples.footprint_T_mount)
 
 
 def static_stretches(samples: Samples, min_rotation: float, max_factors: int = 6000) -> Stretches:
@@ -585,6 +647,7 @@ def calibrate(samples: Samples, config: Config, timing: Timing | None = None,
         CalibrationError: too few informative motions to start.
     """
     start = time.perf_counter()
+    samples = hold_still_odometry(samples)
     pairs = select_pairs(samples, config)
     summary = pairs.summary()
     log.info("motion pairs: %s", ", ".join(f"{k} {v['count']}" for k, v in summary.items()))
