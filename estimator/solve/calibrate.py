@@ -35,6 +35,7 @@ import factors
 from estimator.config import Config
 from estimator.core import poses
 from estimator.core.calibration import PARAMETERS, Calibration, covariance_in_mount_axes
+from estimator.core.kinematics import RobotModel
 from estimator.core.samples import Samples
 from estimator.errors import CalibrationError, ConfigError, UndeterminedError
 from estimator.io.calibfile import write_calibration
@@ -42,7 +43,6 @@ from estimator.solve.pairs import MotionPairs, keyframes, odometry_scales, resca
 from factors.world import world_error, world_factor
 
 if TYPE_CHECKING:
-    from estimator.core.kinematics import RobotModel
     from estimator.timing.offline import Timing
 
 log = logging.getLogger(__name__)
@@ -108,15 +108,63 @@ def _device_sigmas(config: Config, gains: tuple[float, float] = (1.0, 1.0)) -> t
     return device * scale, robot * scale
 
 
+def robot_noise(samples: Samples, robot: RobotModel, config: Config) -> np.ndarray | None:
+    """Per-sample covariance (N, 6, 6) of ``odom_T_mount``'s noise from the joints, through the kinematics.
+
+    Each reported joint on the footprint-mount chain carries
+    ``noise.joint_position`` of encoder noise; it moves the mount by that
+    joint's twist (rotation about its axis, and the lever arm from the axis to
+    the mount), so the mount's noise is ``sigma^2 sum_j nu_j nu_j^T`` with
+    ``nu_j = Log(T(q)^-1 T(q + d e_j)) / d`` in mount axes ([rot; trans], the
+    right perturbation of ``odom_T_mount``). A robot whose legs or shoulders
+    report noisy joints a metre below the mount moves it by millimetres; a
+    wrist by a fraction of that; and the noise is along the joints' own
+    directions, not the same in every axis. None without joint positions.
+    """
+    if samples.joint_positions is None or samples.footprint_T_mount is None or len(samples) == 0:
+        return None
+    names = tuple(samples.joint_names)
+    cols = [i for i, name in enumerate(names) if name in robot.chain_joints]
+    if not cols:
+        return None
+    step = 1e-5
+    base = samples.footprint_T_mount
+    base_inv = poses.inverse(base)
+    out = np.zeros((len(samples), 6, 6))
+    for i in cols:
+        nudged = samples.joint_positions.copy()
+        nudged[:, i] += step
+        rel = np.einsum("nij,njk->nik", base_inv, robot.footprint_T_mount_batch(names, nudged))
+        twist = np.concatenate([poses.rotvec(rel), rel[:, :3, 3]], axis=1) / step  # small: t ~ v
+        out += np.einsum("ni,nj->nij", twist, twist)
+    return out * config.noise.joint_position**2
+
+
+def _robot_covariance(robot_cov: np.ndarray, k: int, s_rob: np.ndarray, gains: tuple[float, float]) -> np.ndarray:
+    """Sample k's mount noise (6x6, [rot; trans]) at the noise gains, with a floor of a tenth of the isotropic model."""
+    d = np.array([gains[0]] * 3 + [gains[1]] * 3)
+    return robot_cov[k] * np.outer(d, d) + np.diag((0.1 * s_rob) ** 2)
+
+
 def _pair_covariance(A: np.ndarray | gtsam.Pose3, B: np.ndarray | gtsam.Pose3, s_dev: np.ndarray, s_rob: np.ndarray,
-                     X: gtsam.Pose3, config: Config) -> np.ndarray:
+                     X: gtsam.Pose3, config: Config, S_i: np.ndarray | None = None,
+                     S_j: np.ndarray | None = None) -> np.ndarray:
     """Covariance of a pair's hand-eye residual: per-pose noise, plus drift in proportion to the motion.
 
-    Odometry and visual-inertial tracking drift by a fraction of the distance
-    and angle travelled (``noise.motion_drift``); long motions get
-    correspondingly larger sigmas, so they cannot drag the rotation.
+    With ``S_i``, ``S_j`` (the two samples' mount noise, ``robot_noise``) the
+    robot side is theirs, ``Ad(X^-1) (S_j + Ad(A^-1) S_i Ad(A^-1)^T) Ad(X^-1)^T``;
+    else the isotropic ``s_rob``. Odometry and visual-inertial tracking drift
+    by a fraction of the distance and angle travelled (``noise.motion_drift``);
+    long motions get correspondingly larger sigmas, so they cannot drag the rotation.
     """
-    cov = factors.motion_covariance(A, B, s_dev[:3], s_dev[3:], s_rob[:3], s_rob[3:], X)
+    if S_i is None or S_j is None:
+        cov = factors.motion_covariance(A, B, s_dev[:3], s_dev[3:], s_rob[:3], s_rob[3:], X)
+    else:
+        A3 = poses.to_pose3(A) if isinstance(A, np.ndarray) else A
+        Ad_Ainv = A3.inverse().AdjointMap()
+        Ad_Xinv = X.inverse().AdjointMap()
+        cov = (factors.motion_covariance(A, B, s_dev[:3], s_dev[3:], 0.0, 0.0, X)
+               + Ad_Xinv @ (S_j + Ad_Ainv @ S_i @ Ad_Ainv.T) @ Ad_Xinv.T)
     drift = config.noise.motion_drift
     if drift > 0.0:
         B3 = poses.to_pose3(B) if isinstance(B, np.ndarray) else B
@@ -313,11 +361,13 @@ def _pairs_outside_stretches(pairs: MotionPairs, stretches: Stretches) -> np.nda
 
 
 def refine(samples: Samples, pairs: MotionPairs, X0: gtsam.Pose3, config: Config,
-           gains: tuple[float, float] = (1.0, 1.0), motion_weight: float = 1.0) -> tuple[gtsam.Pose3, _Terms]:
+           gains: tuple[float, float] = (1.0, 1.0), motion_weight: float = 1.0,
+           robot_cov: np.ndarray | None = None) -> tuple[gtsam.Pose3, _Terms]:
     """Levenberg-Marquardt on world, hand-eye and floor factors, then the linearised terms.
 
     ``gains`` (rotation, translation) scale the configured per-sample sigmas (``_device_sigmas``);
-    ``motion_weight`` is ``_linear_terms``'.
+    ``motion_weight`` is ``_linear_terms``'; ``robot_cov`` (``robot_noise``) the
+    per-sample mount noise from the kinematics (None: the isotropic model).
     """
     noise = config.noise
     s_dev, s_rob = _device_sigmas(config, gains)
@@ -333,12 +383,22 @@ def refine(samples: Samples, pairs: MotionPairs, X0: gtsam.Pose3, config: Config
     def build(X_lin: gtsam.Pose3) -> gtsam.NonlinearFactorGraph:
         graph = gtsam.NonlinearFactorGraph()
         for p in use_pairs:
-            cov = _pair_covariance(pairs.A[p], pairs.B[p], s_dev, s_rob, X_lin, config)
+            S_i = S_j = None
+            if robot_cov is not None:
+                S_i = _robot_covariance(robot_cov, pairs.i[p], s_rob, gains)
+                S_j = _robot_covariance(robot_cov, pairs.j[p], s_rob, gains)
+            cov = _pair_covariance(pairs.A[p], pairs.B[p], s_dev, s_rob, X_lin, config, S_i, S_j)
             model = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Gaussian.Covariance(cov))
             graph.add(factors.handeye_factor(X_KEY, pairs.A[p], pairs.B[p], model))
+        Ad_Xinv = X_lin.inverse().AdjointMap()
         for k in stretches.samples:
+            model_k = world_model
+            if robot_cov is not None:
+                S_k = _robot_covariance(robot_cov, k, s_rob, gains)
+                model_k = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Gaussian.Covariance(
+                    np.diag(s_dev**2) + Ad_Xinv @ S_k @ Ad_Xinv.T))
             graph.add(world_factor(_y_key(stretches.label[k]), X_KEY, samples.map_T_device[k],
-                                   samples.odom_T_mount[k], world_model))
+                                   samples.odom_T_mount[k], model_k))
         floor_model = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(floor_sigmas))
         for k in floor_idx:
             plane = samples.floor[k]
@@ -369,7 +429,7 @@ def refine(samples: Samples, pairs: MotionPairs, X0: gtsam.Pose3, config: Config
     X = values.atPose3(X_KEY)
     Ys = [values.atPose3(_y_key(s)) for s in range(stretches.count)]
     return X, _linear_terms(samples, pairs, use_pairs, stretches, Ys, floor_idx, X, config, floor_sigmas, gains,
-                            motion_weight)
+                            motion_weight, robot_cov)
 
 
 def _guess_pose(config: Config) -> gtsam.Pose3 | None:
@@ -395,7 +455,7 @@ def _schur_x(H: np.ndarray) -> np.ndarray:
 def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, stretches: Stretches,
                   Ys: list[gtsam.Pose3], floor_idx: np.ndarray, X: gtsam.Pose3, config: Config,
                   floor_sigmas: np.ndarray, gains: tuple[float, float] = (1.0, 1.0),
-                  motion_weight: float = 1.0) -> _Terms:
+                  motion_weight: float = 1.0, robot_cov: np.ndarray | None = None) -> _Terms:
     """Information per factor kind and the sandwich covariance of X at the solution.
 
     ``motion_weight``: each sample stands for this many (the samples are a
@@ -415,6 +475,9 @@ def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, s
     s_dev, s_rob = _device_sigmas(config, gains)
     S_dev = np.diag(s_dev**2)
     S_rob = np.diag(s_rob**2)
+    S_rob_n = None  # per-sample mount noise (robot_noise), else the isotropic S_rob for every sample
+    if robot_cov is not None:
+        S_rob_n = np.stack([_robot_covariance(robot_cov, k, s_rob, gains) for k in range(len(samples))])
     dim = 6 + 6 * stretches.count
     Ad_Xinv = X.inverse().AdjointMap()
     n_samples = len(samples)
@@ -446,7 +509,10 @@ def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, s
     for p in use_pairs:
         A = poses.to_pose3(pairs.A[p])
         B = poses.to_pose3(pairs.B[p])
-        cov_e = _pair_covariance(A, B, s_dev, s_rob, X, config)
+        S_i = S_j = None
+        if S_rob_n is not None:
+            S_i, S_j = S_rob_n[pairs.i[p]], S_rob_n[pairs.j[p]]
+        cov_e = _pair_covariance(A, B, s_dev, s_rob, X, config, S_i, S_j)
         W = np.linalg.inv(cov_e)
         Hl: list = []
         e = factors.handeye_error(A, B, X, X, Hl)
@@ -467,7 +533,11 @@ def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, s
         J = np.zeros((6, dim))
         J[:, :6] = Hl[1]
         J[:, 6 + 6 * s: 12 + 6 * s] = Hl[0]
-        JW = add_motion(e, J, W_world, cov_world)
+        if S_rob_n is not None:
+            cov_k = np.diag(s_dev**2) + Ad_Xinv @ S_rob_n[k] @ Ad_Xinv.T
+            JW = add_motion(e, J, np.linalg.inv(cov_k), cov_k)
+        else:
+            JW = add_motion(e, J, W_world, cov_world)
         infl_dev[k] -= JW
         infl_rob[k] += JW @ Ad_Xinv
     chi2, expected = totals["chi2"], totals["expected"]
@@ -499,7 +569,8 @@ def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, s
         H_prior[:6, :6] = np.diag(1.0 / PRIOR_SIGMAS**2)
     H_total = H_motion + H_floor + H_prior + np.eye(dim) / REGULARISER_SIGMA**2
     meat = (np.einsum("nij,jk,nlk->il", infl_dev, S_dev, infl_dev)
-            + np.einsum("nij,jk,nlk->il", infl_rob, S_rob, infl_rob) + H_prior)
+            + (np.einsum("nij,njk,nlk->il", infl_rob, S_rob_n, infl_rob) if S_rob_n is not None
+               else np.einsum("nij,jk,nlk->il", infl_rob, S_rob, infl_rob)) + H_prior)
     for G in floor_groups.values():
         meat += G @ np.diag(floor_sigmas**2) @ G.T
     H_inv = np.linalg.inv(H_total)
@@ -518,7 +589,8 @@ def _linear_terms(samples: Samples, pairs: MotionPairs, use_pairs: np.ndarray, s
     )
 
 
-def information_at(samples: Samples, X: gtsam.Pose3, config: Config, motion_weight: float = 1.0) -> _Terms:
+def information_at(samples: Samples, X: gtsam.Pose3, config: Config, motion_weight: float = 1.0,
+                   robot: RobotModel | None = None) -> _Terms:
     """The linearised terms of the refined problem at a given X, without solving (noise-free samples).
 
     Each still stretch's ``Y = map_T_odom`` is taken from its first sample, as
@@ -536,12 +608,14 @@ def information_at(samples: Samples, X: gtsam.Pose3, config: Config, motion_weig
                                  @ poses.inverse(samples.odom_T_mount[k])))
     noise = config.noise
     floor_sigmas = np.array([noise.floor_distance, noise.floor_angle, noise.floor_angle])
+    robot_cov = robot_noise(samples, robot, config) if robot is not None else None
     return _linear_terms(samples, pairs, use_pairs, stretches, Ys, _floor_indices(samples), X, config, floor_sigmas,
-                         motion_weight=motion_weight)
+                         motion_weight=motion_weight, robot_cov=robot_cov)
 
 
 def _refit_noise(samples: Samples, pairs: MotionPairs, X: gtsam.Pose3, terms: _Terms,
-                 config: Config, motion_weight: float = 1.0) -> tuple[gtsam.Pose3, _Terms, tuple[float, float]]:
+                 config: Config, motion_weight: float = 1.0,
+                 robot_cov: np.ndarray | None = None) -> tuple[gtsam.Pose3, _Terms, tuple[float, float]]:
     """Refine again at the noise the residuals show, rotation and translation each by its own residuals.
 
     Noise the config did not expect (a noisier device, a tag tracker, a drifting
@@ -574,7 +648,7 @@ def _refit_noise(samples: Samples, pairs: MotionPairs, X: gtsam.Pose3, terms: _T
         gains = (gains[0] * step[0], gains[1] * step[1])
         log.info("the motion residuals are %.2f x (rotation) and %.2f x (translation) the configured noise: "
                  "refining again with that noise", *gains)
-        X, terms = refine(samples, pairs, X, config, gains, motion_weight)
+        X, terms = refine(samples, pairs, X, config, gains, motion_weight, robot_cov)
         step = steps(terms)
     return X, terms, gains
 
@@ -625,13 +699,13 @@ def calibrate_session(path: str | Path, config: Config, robot: RobotModel | None
     timing = estimate_timing(streams, config)
     log.info("%s (%.2f s)", timing.summary(), time.perf_counter() - start)
     samples = align(streams, config, timing.time_offset, timing.joint_latency)
-    result = calibrate(samples, config, timing)
+    result = calibrate(samples, config, timing, robot=streams.robot)
     result.samples = samples
     return result
 
 
 def calibrate(samples: Samples, config: Config, timing: Timing | None = None,
-              motion_weight: float = 1.0) -> CalibrationResult:
+              motion_weight: float = 1.0, robot: RobotModel | None = None) -> CalibrationResult:
     """Estimate X = mount_T_device from a session's motions (and floor).
 
     Args:
@@ -642,6 +716,9 @@ def calibrate(samples: Samples, config: Config, timing: Timing | None = None,
         motion_weight: the samples are a subsample, each standing for this many
             of the session's (guided capture's cheap look): the motion
             information counts that many times, the floor's once.
+        robot: the kinematics: the mount's noise from each reported joint
+            through it (``robot_noise``); None: an isotropic model of a few
+            joints with lever arms of a few decimetres.
 
     Raises:
         CalibrationError: too few informative motions to start.
@@ -662,8 +739,9 @@ def calibrate(samples: Samples, config: Config, timing: Timing | None = None,
         samples = rescale_odometry(samples, *scales)
         pairs = select_pairs(samples, config)
     X0, cf_info = closed_form_start(samples, pairs, config)
-    X, terms = refine(samples, pairs, X0, config, motion_weight=motion_weight)
-    X, terms, gains = _refit_noise(samples, pairs, X, terms, config, motion_weight)
+    robot_cov = robot_noise(samples, robot, config) if robot is not None else None
+    X, terms = refine(samples, pairs, X0, config, motion_weight=motion_weight, robot_cov=robot_cov)
+    X, terms, gains = _refit_noise(samples, pairs, X, terms, config, motion_weight, robot_cov)
     obs = observability(X, terms)
     scale = terms.chi2 / max(terms.expected_chi2 - 6.0, 1.0)
     # The residuals say how good the noise settings were: scale the covariance by it.

@@ -206,7 +206,7 @@ class Capture:
         try:
             streams = streams_from_messages(messages, self.config, self.robot, "<capture>")
             samples = align(streams, self.config)
-            return calibrate(samples, self.cheap, motion_weight=weight), samples
+            return calibrate(samples, self.cheap, motion_weight=weight, robot=self.robot), samples
         except (CalibrationError, SessionError) as exc:
             log.debug("capture: no estimate yet: %s", exc)
             return None, None
@@ -219,7 +219,7 @@ class Capture:
             streams = streams_from_messages(self.messages, self.config, self.robot, "<capture>")
             timing = estimate_timing(streams, self.config)
             samples = align(streams, self.config, timing.time_offset, timing.joint_latency)
-            result = calibrate(samples, self.config, timing)
+            result = calibrate(samples, self.config, timing, robot=self.robot)
             result.samples = samples
             return result
         except (CalibrationError, SessionError) as exc:

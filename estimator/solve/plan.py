@@ -314,7 +314,7 @@ def information(robot: RobotModel, config: Config, X: gtsam.Pose3, motions: list
                 standing: dict[str, float] | None = None) -> np.ndarray:
     """The information (6x6, tx..rz, mount axes) calibration would draw from these motions."""
     samples = synthetic_samples(robot, X, motions, floor, standing)
-    return _mount_information(X, information_at(samples, X, config))
+    return _mount_information(X, information_at(samples, X, config, robot=robot))
 
 
 def _mount_information(X: gtsam.Pose3, terms: Any) -> np.ndarray:

@@ -44,7 +44,13 @@ from estimator.core.samples import Samples
 from estimator.errors import ConfigError, SessionError, SlamcalError
 from estimator.io.calibfile import read_calibration
 from estimator.io.session import read_session
-from estimator.solve.calibrate import CHI6_MEDIAN_NORM, _device_sigmas, _pair_covariance
+from estimator.solve.calibrate import (
+    CHI6_MEDIAN_NORM,
+    _device_sigmas,
+    _pair_covariance,
+    _robot_covariance,
+    robot_noise,
+)
 from estimator.solve.pairs import select_pairs
 
 MIN_TURN = 0.5  # rad: a turn in place this long is checked
@@ -178,8 +184,12 @@ def closures(samples: Samples, map_T_footprint: np.ndarray) -> list[dict[str, fl
     return out
 
 
-def residual_ratio(samples: Samples, calibration: Calibration, config: Config) -> tuple[float | None, int]:
-    """Median whitened hand-eye residual at the calibration's X over the chi(6) median, and the pair count."""
+def residual_ratio(samples: Samples, calibration: Calibration, config: Config,
+                   robot: RobotModel | None = None) -> tuple[float | None, int]:
+    """Median whitened hand-eye residual at the calibration's X over the chi(6) median, and the pair count.
+
+    With ``robot`` the mount's noise is the kinematics' (``solve.calibrate.robot_noise``), as calibrate's.
+    """
     pairs = select_pairs(samples, config)
     if len(pairs) == 0:
         return None, 0
@@ -191,6 +201,7 @@ def residual_ratio(samples: Samples, calibration: Calibration, config: Config) -
     undetermined = np.diag(cov_X) > 1.0
     cov_X = np.where(np.outer(undetermined, undetermined) | np.outer(undetermined, ~undetermined)
                      | np.outer(~undetermined, undetermined), 0.0, cov_X)
+    robot_cov = robot_noise(samples, robot, config) if robot is not None else None
     norms = []
     for p in range(len(pairs)):
         A = poses.to_pose3(pairs.A[p])
@@ -198,12 +209,17 @@ def residual_ratio(samples: Samples, calibration: Calibration, config: Config) -
         H: list = []
         e = factors.handeye_error(A, B, X, X, H)
         J = H[0] + H[1]
-        cov = _pair_covariance(A, B, s_dev, s_rob, X, config) + J @ cov_X @ J.T
+        S_i = S_j = None
+        if robot_cov is not None:
+            S_i = _robot_covariance(robot_cov, pairs.i[p], s_rob, gains)
+            S_j = _robot_covariance(robot_cov, pairs.j[p], s_rob, gains)
+        cov = _pair_covariance(A, B, s_dev, s_rob, X, config, S_i, S_j) + J @ cov_X @ J.T
         norms.append(math.sqrt(float(e @ np.linalg.solve(cov, e))))
     return float(np.median(norms) / CHI6_MEDIAN_NORM), len(pairs)
 
 
-def verify(samples: Samples, calibration: Calibration, config: Config) -> Verification:
+def verify(samples: Samples, calibration: Calibration, config: Config,
+           robot: RobotModel | None = None) -> Verification:
     """Every check the session allows, against ``config.verify.tolerance``."""
     if samples.footprint_T_mount is None:
         raise ConfigError("verify: the config names no robot.urdf (the footprint needs the kinematics)")
@@ -214,7 +230,7 @@ def verify(samples: Samples, calibration: Calibration, config: Config) -> Verifi
                                   "residual_ratio": tol.residual_ratio})
     out.turns = turn_circles(samples, map_T_footprint)
     out.closures = closures(samples, map_T_footprint)
-    out.residual_ratio, out.pairs = residual_ratio(samples, calibration, config)
+    out.residual_ratio, out.pairs = residual_ratio(samples, calibration, config, robot)
     for turn in out.turns:
         if turn["radius"] > tol.circle_radius:
             out.failures.append(f"turn in place at {turn['t0']:.1f}-{turn['t1']:.1f} s: the footprint circles at "
@@ -266,9 +282,10 @@ def main(args: argparse.Namespace) -> int:
         raise ConfigError(f"{args.calibration}: mount_frame '{calibration.mount_frame}' differs from the "
                           f"config's robot.mount_frame '{config.robot.mount_frame}'")
     timing = calibration.timing
-    samples = read_session(args.session, config, RobotModel(config.robot),
+    robot = RobotModel(config.robot)
+    samples = read_session(args.session, config, robot,
                            timing.time_offset if timing else None, timing.joint_latency if timing else None)
-    result = verify(samples, calibration, config)
+    result = verify(samples, calibration, config, robot)
     print(format_verification(result))
     if not result.passed:
         raise VerifyFailed(f"{len(result.failures)} check(s) failed")
