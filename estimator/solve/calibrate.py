@@ -37,7 +37,7 @@ from estimator.core import poses
 from estimator.core.calibration import PARAMETERS, Calibration, covariance_in_mount_axes
 from estimator.core.kinematics import RobotModel
 from estimator.core.samples import Samples
-from estimator.errors import CalibrationError, ConfigError, UndeterminedError
+from estimator.errors import CalibrationError, UndeterminedError
 from estimator.io.calibfile import write_calibration
 from estimator.solve.pairs import MotionPairs, keyframes, odometry_scales, rescale_odometry, select_pairs
 from factors.world import world_error, world_factor
@@ -802,17 +802,7 @@ def main(args: argparse.Namespace) -> int:
     """`slamcal calibrate SESSION... --config C --out calib.yaml` (several sessions: ``solve.many``)."""
     from estimator.solve import many
 
-    sessions = list(args.session) if isinstance(args.session, list) else [args.session]
-    if len(sessions) == 1:
-        return main_one(argparse.Namespace(**{**vars(args), "session": sessions[0]}))
-    Config.from_yaml(args.config)  # a bad config is one error, not one per session
-    names = many.session_names(sessions)
-    if args.out.exists() and not args.out.is_dir():
-        raise ConfigError(f"--out {args.out}: several sessions write a folder, and this is a file")
-    args.out.mkdir(parents=True, exist_ok=True)
-    runs = [argparse.Namespace(**{**vars(args), "session": path, "out": args.out / f"{name}.yaml"})
-            for path, name in zip(sessions, names, strict=True)]
-    return many.run_sessions(main_one, runs, args.jobs, "calibrate")
+    return many.main_sessions(args, main_one, "calibrate", {"out": ".yaml"})
 
 
 def main_one(args: argparse.Namespace) -> int:

@@ -26,6 +26,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from estimator.config import Config
 from estimator.errors import ConfigError, SlamcalError
 
 
@@ -55,6 +56,39 @@ def session_names(sessions: Sequence[Path]) -> list[str]:
             return names
     raise ConfigError("sessions: two of them would write the same result file: "
                       + ", ".join(str(p) for p in sessions))
+
+
+def main_sessions(args: argparse.Namespace, job: Callable[[argparse.Namespace], int], command: str,
+                  outputs: dict[str, str]) -> int:
+    """A command's ``main`` for one session or several: the single-session ``job`` once per session.
+
+    Args:
+        args: the command's arguments; ``args.session`` one path or a list, ``args.config``, ``args.jobs``.
+        job: the single-session command (``main_one``).
+        command: the command's name, for the report.
+        outputs: the output options (``args.<name>``) that become a folder with several sessions,
+            each mapped to the suffix of a session's file in it (``{"out": ".tum", "bag": ""}``);
+            an output left as None stays None.
+
+    Raises:
+        ConfigError: a bad config (once, not per session), or an output that is a file.
+    """
+    sessions = list(args.session) if isinstance(args.session, list) else [args.session]
+    if len(sessions) == 1:
+        return job(argparse.Namespace(**{**vars(args), "session": sessions[0]}))
+    Config.from_yaml(args.config)  # a bad config is one error, not one per session
+    names = session_names(sessions)
+    folders = {name: getattr(args, name) for name in outputs if getattr(args, name) is not None}
+    for name, folder in folders.items():
+        if folder.exists() and not folder.is_dir():
+            raise ConfigError(f"--{name} {folder}: several sessions write a folder, and this is a file")
+    for folder in folders.values():
+        folder.mkdir(parents=True, exist_ok=True)
+    runs = [argparse.Namespace(**{**vars(args), "session": path,
+                                  **{name: None if name not in folders else folders[name] / f"{session}{suffix}"
+                                     for name, suffix in outputs.items()}})
+            for path, session in zip(sessions, names, strict=True)]
+    return run_sessions(job, runs, args.jobs, command)
 
 
 def _run_one(job: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> SessionRun:

@@ -454,22 +454,7 @@ def main(args: argparse.Namespace) -> int:
     """``slamcal smooth``: one session, or several (``--jobs``; ``solve.many``)."""
     from estimator.solve import many
 
-    sessions = list(args.session) if isinstance(args.session, list) else [args.session]
-    if len(sessions) == 1:
-        return main_one(argparse.Namespace(**{**vars(args), "session": sessions[0]}))
-    Config.from_yaml(args.config)  # a bad config is one error, not one per session
-    names = many.session_names(sessions)
-    if args.out.exists() and not args.out.is_dir():
-        raise ConfigError(f"--out {args.out}: several sessions write a folder, and this is a file")
-    if args.bag is not None and args.bag.exists() and not args.bag.is_dir():
-        raise ConfigError(f"--bag {args.bag}: several sessions write a folder, and this is a file")
-    args.out.mkdir(parents=True, exist_ok=True)
-    if args.bag is not None:
-        args.bag.mkdir(parents=True, exist_ok=True)
-    runs = [argparse.Namespace(**{**vars(args), "session": path, "out": args.out / f"{name}.tum",
-                                  "bag": None if args.bag is None else args.bag / name})
-            for path, name in zip(sessions, names, strict=True)]
-    return many.run_sessions(main_one, runs, args.jobs, "smooth")
+    return many.main_sessions(args, main_one, "smooth", {"out": ".tum", "bag": ""})
 
 
 def main_one(args: argparse.Namespace) -> int:
